@@ -202,6 +202,16 @@ class Survey:
         """(k,) bool: rows with all of x, y and z measured."""
         return np.all(np.isfinite(self.xyz_m), axis=1)
 
+    def coordinates(self, device_ids: Sequence[str], sigma_ga_m: float = math.nan
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One entry per surveyed coordinate, row by row: (device index in ``device_ids``,
+        axis 0..2, value [m], std [m]: the row's std_m, else ``sigma_ga_m``)."""
+        order = {d: k for k, d in enumerate(device_ids)}
+        idx = np.array([order[d] for d in self.ids], dtype=np.int64)
+        rows, axes = np.nonzero(np.isfinite(self.xyz_m))
+        std = np.where(np.isnan(self.std_m), sigma_ga_m, self.std_m)
+        return idx[rows], axes, self.xyz_m[rows, axes], std[rows]
+
     @classmethod
     def from_rows(
         cls,

@@ -135,16 +135,10 @@ def _naive_inputs(sc):
     ids = rd.device_ids
     p = pair_table(rd)
     sv = sc.survey
-    sdev, scoord, sval = [], [], []
-    for r, d in enumerate(sv.ids):
-        for c in range(3):
-            if np.isfinite(sv.xyz_m[r, c]):
-                sdev.append(ids.index(d))
-                scoord.append(c)
-                sval.append(sv.xyz_m[r, c])
+    sdev, scoord, sval, _ = sv.coordinates(ids)
     res0 = solve_topology(rd, sv, SolveOptions(sigma_uwb_m=0.05))
     x0 = np.array([res0.position(d) for d in ids]) + 0.05
-    return p, np.array(sdev), np.array(scoord), np.array(sval), x0
+    return p, sdev, scoord, sval, x0
 
 
 def _naive_solve(inputs) -> np.ndarray:

@@ -38,18 +38,10 @@ def crlb_trace(sc: scenarios.Scenario, free_ids: list[str]) -> float:
     truth = np.array([sc.position(d) for d in ids])
     pairs = pair_table(rd)
     sig = sc.sigma_uwb_m / np.sqrt(pairs.count)
-    sv = sc.survey
-    dev, coord, val, ss = [], [], [], []
-    for r, d in enumerate(sv.ids):
-        for c in range(3):
-            if np.isfinite(sv.xyz_m[r, c]):
-                dev.append(ids.index(d))
-                coord.append(c)
-                val.append(sv.xyz_m[r, c])
-                ss.append(sv.std_m[r] if np.isfinite(sv.std_m[r]) else sc.sigma_ga_m)
+    dev, coord, val, ss = sc.survey.coordinates(ids, sc.sigma_ga_m)
     model = nls.Model(n=len(ids), pair_p=pairs.i, pair_q=pairs.j, pair_r_m=pairs.median_m,
-                      pair_sigma_m=sig, sv_dev=np.array(dev), sv_coord=np.array(coord),
-                      sv_value_m=np.array(val), sv_sigma_m=np.array(ss),
+                      pair_sigma_m=sig, sv_dev=dev, sv_coord=coord,
+                      sv_value_m=val, sv_sigma_m=ss,
                       free=np.ones((len(ids), 3), dtype=bool), eliminate=rd.is_tag.copy())
     lin = nls.linearise(model, truth)
     c = cov.covariance(cov.build(lin, np.ones(model.n_obs)))

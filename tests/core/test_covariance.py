@@ -13,18 +13,11 @@ def _model(sc, offset=False):
     rd = sc.ranges
     ids = rd.device_ids
     p = pair_table(rd)
-    sv = sc.survey
-    dev, coord, val = [], [], []
-    for r, d in enumerate(sv.ids):
-        for c in range(3):
-            if np.isfinite(sv.xyz_m[r, c]):
-                dev.append(ids.index(d))
-                coord.append(c)
-                val.append(sv.xyz_m[r, c])
+    dev, coord, val, _ = sc.survey.coordinates(ids)
     n = len(ids)
     m = nls.Model(n=n, pair_p=p.i, pair_q=p.j, pair_r_m=p.median_m,
-                  pair_sigma_m=np.full(p.size, 0.05), sv_dev=np.array(dev),
-                  sv_coord=np.array(coord), sv_value_m=np.array(val),
+                  pair_sigma_m=np.full(p.size, 0.05), sv_dev=dev,
+                  sv_coord=coord, sv_value_m=val,
                   sv_sigma_m=np.full(len(dev), 0.01), free=np.ones((n, 3), dtype=bool),
                   eliminate=rd.is_tag.copy(), offset=offset)
     truth = np.array([sc.position(d) for d in ids])

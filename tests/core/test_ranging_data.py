@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core.ranging_data import pair_table, parse_ranges, parse_survey, read_ranges
+from app.core.ranging_data import Survey, pair_table, parse_ranges, parse_survey, read_ranges
 from app.errors import InputError
 
 GOOD = "from,to,range_m\nA1,A2,5.0\nA1,T1,3.0\nA2,T1,4.0\nA1,A2,5.2\n"
@@ -96,3 +96,14 @@ def test_pair_mean_and_sigma_are_inverse_variance_weighted(rows, sigma):
         assert mean[k] == pytest.approx((w * v).sum() / w.sum(), rel=1e-12)
         assert sig[k] == pytest.approx(1 / np.sqrt(w.sum()), rel=1e-12)
         assert p.count[k] == len(sel)
+
+
+def test_survey_coordinates_lists_every_measured_cell_row_by_row():
+    import math
+
+    sv = Survey.from_rows(["A2", "A1"], np.array([[1.0, 2.0, 3.0], [np.nan, np.nan, 2.5]]),
+                          [0.02, np.nan])
+    dev, axis, value, std = sv.coordinates(["A1", "A2", "T1"], sigma_ga_m=0.01)
+    assert list(dev) == [1, 1, 1, 0] and list(axis) == [0, 1, 2, 2]
+    assert list(value) == [1.0, 2.0, 3.0, 2.5] and list(std) == [0.02, 0.02, 0.02, 0.01]
+    assert math.isnan(sv.coordinates(["A1", "A2"])[3][3])
