@@ -1,10 +1,13 @@
 """The live uncertainty map: eq. 18's 3-sigma horizontal error over the floor.
 
-Cells are coloured with viridis (readable for colour-blind users) on a fixed scale chosen
-when the first map arrives, so a map that improves gets visibly darker; cells that see
-fewer than 3 anchors are grey ("not covered"), never a colour-scale outlier. Anchors with
-their 3-sigma ellipses and the tag stops are drawn on top. A colour bar in metres sits on
-the right. Redraws happen on the view's 25 Hz timer from the newest buffers.
+Cells are coloured with viridis (readable for colour-blind users) on a scale chosen afresh
+for every map (from its smallest value to its 98th percentile, at most 4x its median, so a
+few near-singular cells do not wash the map out; the colour bar says when the top is
+clipped); cells that see fewer than 3 anchors are grey ("not covered"), never a
+colour-scale outlier. Anchors with their 3-sigma ellipses (near black on a white halo,
+enlarged by a stated factor, with a scale bar) and the numbered tag stops are drawn on
+top; the legend sits under the map. Redraws happen on the view's 25 Hz timer from the
+newest buffers.
 """
 
 from __future__ import annotations
@@ -14,7 +17,9 @@ import pyqtgraph as pg
 from PySide6.QtCore import QRectF, QTimer
 from PySide6.QtWidgets import QHBoxLayout, QLabel, QVBoxLayout, QWidget
 
-from app.gui.views import ANCHOR_COLOUR, ELLIPSE_COLOUR, REDRAW_MS, STOP_COLOUR, ellipse_points
+from app.gui.plot_labels import EllipseScaleBar, Labels, legend_below, place_labels
+from app.gui.views import (ANCHOR_COLOUR, ELLIPSE_COLOUR, REDRAW_MS, STOP_COLOUR, ellipse_polyline,
+                           enlargement, extent, stop_names)
 
 GREY = np.array([200, 200, 200, 255], dtype=np.uint8)
 _LUT = pg.colormap.get("viridis").getLookupTable(nPts=256, alpha=True)
@@ -31,6 +36,19 @@ def colours(sigma3_m: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return rgba
 
 
+def colour_scale(sigma3_m: np.ndarray) -> tuple[float, float, bool]:
+    """(lo, hi, clipped) [m] of one map's colour scale (see module docstring)."""
+    v = np.asarray(sigma3_m, dtype=float)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return 0.0, 1.0, False
+    lo = float(v.min())
+    hi = min(float(np.percentile(v, 98)), 4.0 * float(np.median(v)))
+    if hi <= lo:
+        hi = lo + max(1e-3, 0.05 * lo)
+    return lo, hi, bool(float(v.max()) > hi * 1.0001)
+
+
 class HeatmapView(QWidget):
     """Heatmap with anchors, ellipses and a colour bar (see module docstring)."""
 
@@ -40,20 +58,33 @@ class HeatmapView(QWidget):
         self.plot.setAspectLocked(True)
         self.plot.setLabel("bottom", "x [m]")
         self.plot.setLabel("left", "y [m]")
+        for side in ("bottom", "left"):
+            self.plot.getAxis(side).enableAutoSIPrefix(False)
         self.plot.setMenuEnabled(False)
         self.plot.setTitle("Predicted horizontal 3-sigma error of a tag (eq. 18)", size="10pt")
+        pi = self.plot.getPlotItem()
+        self.legend = legend_below(pi, 4)
         self.image = pg.ImageItem()
         self.plot.addItem(self.image)
-        self.ellipses = pg.PlotDataItem(pen=pg.mkPen(ELLIPSE_COLOUR, width=2.5), connect="finite")
+        self.halo = pg.PlotDataItem(pen=pg.mkPen("w", width=4.5), connect="finite")
+        self.plot.addItem(self.halo)
+        self.ellipses = pg.PlotDataItem(pen=pg.mkPen(ELLIPSE_COLOUR, width=2), connect="finite",
+                                        name="anchor 3-sigma ellipse")
         self.plot.addItem(self.ellipses)
-        self.stops = pg.ScatterPlotItem(size=7, pen=pg.mkPen("w"), brush=pg.mkBrush(STOP_COLOUR))
+        self.stops = pg.ScatterPlotItem(size=7, pen=pg.mkPen("w"), brush=pg.mkBrush(STOP_COLOUR),
+                                        name="tag stop (number)")
         self.plot.addItem(self.stops)
         self.anchors = pg.ScatterPlotItem(size=10, pen=pg.mkPen("w", width=1.2),
-                                          brush=pg.mkBrush(ANCHOR_COLOUR), symbol="t1")
+                                          brush=pg.mkBrush(ANCHOR_COLOUR), symbol="t1", name="anchor")
         self.plot.addItem(self.anchors)
-        self._labels: list[pg.TextItem] = []
+        self._grey = pg.ScatterPlotItem(symbol="s", size=10, pen=pg.mkPen("#9e9e9e"),
+                                        brush=pg.mkBrush(*GREY[:3]))
+        self.legend.addItem(self._grey, "grey: fewer than 3 anchors")
+        self.anchor_labels = Labels(pi, "w", fill=pg.mkBrush(ANCHOR_COLOUR))
+        self.stop_labels = Labels(pi, STOP_COLOUR, point_size=8, bold=False)
+        self.scale_bar = EllipseScaleBar(pi.getViewBox())
         self.bar = pg.PlotWidget()
-        self.bar.setFixedWidth(92)
+        self.bar.setFixedWidth(96)
         self.bar.setMouseEnabled(False, False)
         self.bar.hideAxis("bottom")
         self.bar.hideAxis("left")
@@ -61,6 +92,7 @@ class HeatmapView(QWidget):
         self.bar.setLabel("right", "3-sigma error [m]")
         self.bar.getAxis("right").enableAutoSIPrefix(False)
         self.bar.setMenuEnabled(False)
+        self.bar.setTitle("", size="8pt")
         self.bar_image = pg.ImageItem()
         self.bar.addItem(self.bar_image)
         self.caption = QLabel("waiting for the first solve with the survey ...")
@@ -68,49 +100,65 @@ class HeatmapView(QWidget):
         self.caption.setObjectName("caption")
         row = QHBoxLayout()
         row.addWidget(self.plot, 1)
-        bar_col = QVBoxLayout()
-        bar_col.addWidget(self.bar, 1)
-        grey = QLabel("grey: not covered\n(< 3 anchors)")
-        grey.setObjectName("small")
-        bar_col.addWidget(grey)
-        row.addLayout(bar_col)
+        row.addWidget(self.bar)
         lay = QVBoxLayout(self)
         lay.setContentsMargins(0, 0, 0, 0)
         lay.addLayout(row, 1)
         lay.addWidget(self.caption)
         self.scale: tuple[float, float] | None = None
+        self.clipped = False
+        self.ellipse_scale = 1.0
         self.map = None
+        self.note = ""
         self.stop_xy = np.zeros((0, 2))
+        self.stop_ids: tuple[str, ...] | None = None
         self.updates = 0
         self.redraws = 0
         self._dirty = False
+        self._relabel = False
+        vb = pi.getViewBox()
+        vb.sigResized.connect(self._needs_labels)
+        vb.sigRangeChanged.connect(self._needs_labels)
         self.timer = QTimer(self)
         self.timer.setInterval(REDRAW_MS)
         self.timer.timeout.connect(self._tick)
         self.timer.start()
 
-    def set_map(self, m, stops_m=None, note: str = "") -> None:
-        """A new map (app.workflow.solver.Map); drawn on the next timer tick."""
+    def set_map(self, m, stops_m=None, note: str = "", stop_ids=None) -> None:
+        """A new map (app.workflow.solver.Map); drawn on the next timer tick with a colour
+        scale of its own."""
         self.map = m
         self.note = note
         if stops_m is not None:
             self.stop_xy = np.asarray(stops_m, dtype=float).reshape(-1, 3)[:, :2]
-        if self.scale is None and m is not None:
-            v = m.sigma3_m[np.isfinite(m.sigma3_m)]
-            if v.size:
-                lo, hi = float(v.min()), float(v.max())
-                self.scale = (lo * 0.9, hi * 1.25 if hi > lo else lo * 1.5 + 1e-3)
+            self.stop_ids = tuple(stop_ids) if stop_ids is not None else None
+        if m is not None:
+            lo, hi, self.clipped = colour_scale(m.sigma3_m)
+            self.scale = (lo, hi)
         self.updates += 1
         self._dirty = True
+
+    def _needs_labels(self, *args) -> None:
+        self._relabel = True
 
     def _tick(self) -> None:
         if self._dirty:
             self._dirty = False
             self.redraws += 1
             self._redraw()
+            self._relabel = True
+        if self._relabel and self.map is not None:
+            self._relabel = False
+            self.scale_bar.update_bar()
+            place_labels(self.plot.getPlotItem(), [self.anchor_labels, self.stop_labels],
+                         avoid=[self.scale_bar.scene_rect()])
 
     def stop(self) -> None:
         self.timer.stop()
+
+    def text_items(self) -> list[pg.TextItem]:
+        """The labels on the map now (for the readability checks)."""
+        return self.anchor_labels.items + self.stop_labels.items
 
     def _redraw(self) -> None:
         m = self.map
@@ -126,30 +174,27 @@ class HeatmapView(QWidget):
         a = m.anchors_m
         self.anchors.setData(a[:, 0], a[:, 1])
         self.stops.setData(self.stop_xy[:, 0], self.stop_xy[:, 1])
+        self.anchor_labels.set(m.anchor_ids, a[:, :2])
+        self.stop_labels.set(stop_names(self.stop_ids, len(self.stop_xy)), self.stop_xy)
         big = float(m.xy_axes_m.max()) if m.xy_axes_m.size else 0.0
-        scale = max(1.0, round(0.6 / big)) if big > 0 else 1.0
-        pts = []
-        for c, ax, ang in zip(a, m.xy_axes_m, m.xy_angle_rad):
-            pts += [ellipse_points(c, ax, ang, scale=scale), np.full((1, 2), np.nan)]
-        arr = np.vstack(pts) if pts else np.zeros((0, 2))
+        self.ellipse_scale = scale = enlargement(big, extent(np.column_stack(
+            [m.x_m[[0, -1]], m.y_m[[0, -1]]])))
+        arr = ellipse_polyline(a[:, :2], m.xy_axes_m, m.xy_angle_rad, scale)
+        self.halo.setData(arr[:, 0], arr[:, 1])
         self.ellipses.setData(arr[:, 0], arr[:, 1])
-        for t in self._labels:
-            self.plot.removeItem(t)
-        self._labels = []
-        for name, (x, y, _) in zip(m.anchor_ids, a):
-            t = pg.TextItem(name, color="w", anchor=(-0.2, 1.2), fill=pg.mkBrush(ANCHOR_COLOUR))
-            t.setPos(float(x), float(y))
-            self.plot.addItem(t)
-            self._labels.append(t)
+        self.legend.getLabel(self.ellipses).setText(
+            "anchor 3-sigma ellipse" if scale <= 1 else f"anchor 3-sigma ellipse, {scale:g}x enlarged")
+        self.scale_bar.set_scale(scale, big)
+        self.plot.getViewBox().autoRange(padding=0.04)
         grad = np.linspace(lo, hi, 256)[None, :]
         self.bar_image.setImage(np.transpose(colours(grad, lo, hi), (1, 0, 2)), autoLevels=False)
         self.bar_image.setRect(QRectF(0, lo, 1, hi - lo))
         self.bar.setYRange(lo, hi, padding=0)
         self.bar.setXRange(0, 1, padding=0)
+        self.bar.setTitle(f"top >= {hi:.3g} m" if self.clipped else "", size="8pt")
         worst = m.worst_sigma3_m
         best = float(np.nanmin(m.sigma3_m)) if np.isfinite(m.sigma3_m).any() else float("nan")
         self.caption.setText(
-            f"At tag height z = {m.z_m:.2f} m: 3-sigma {best * 100:.1f} to {worst * 100:.1f} cm "
-            f"over {100 * m.covered:.0f} % of the floor. Brighter = less accurate: add an "
-            f"anchor there or record more tag stops. Ellipses: anchor 3-sigma, drawn "
-            f"{scale:g}x enlarged. {self.note}")
+            f"At tag height z = {m.z_m:.2f} m: 3-sigma {best:.3f} to {worst:.3f} m over "
+            f"{100 * m.covered:.0f} % of the floor. Brighter = less accurate: add an anchor there "
+            f"or record more tag stops. {self.note}")

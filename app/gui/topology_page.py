@@ -224,7 +224,7 @@ class TopologyPage(FlowPage):
         anchors = [k for k, r in enumerate(res.roles) if r == "anchor"]
         stops = [k for k, r in enumerate(res.roles) if r == "tag"]
         self.plan.set_positions([res.ids[k] for k in anchors], res.positions_m[anchors],
-                                res.positions_m[stops])
+                                res.positions_m[stops], stop_ids=[res.ids[k] for k in stops])
         self.plan.set_edges(graph_edges(out))
         ids, centres, axes, angles = solver.xy_ellipses(res)
         self.plan.set_ellipses(centres, axes, angles)

@@ -108,7 +108,8 @@ class UncertaintyPage(FlowPage):
         stops = res.positions_m[[k for k, r in enumerate(res.roles) if r == "tag"]]
         if m is not None:
             self.heatmap.set_map(m, stops, note=f"Solve {self.solves} at {time.strftime('%H:%M:%S')} "
-                                 f"from {out.rows} ranges.")
+                                 f"from {out.rows} ranges.",
+                                 stop_ids=[k for k, r in zip(res.ids, res.roles) if r == "tag"])
             self.elevation.set_data(m.anchor_ids, m.anchors_m, stops, m.xz_axes_m, m.xz_angle_rad)
         ranges = [o for o in res.outliers if o.coord is None]
         self.outliers.setRowCount(len(ranges))

@@ -4,6 +4,11 @@ Both draw from numpy buffers on a ~25 Hz QTimer: callers hand over new arrays wi
 ``set_*`` (cheap, any rate) and the view redraws on its next tick if something changed.
 The floor plan shows anchors, tag stops, the ranging graph coloured by residual (eq. 15)
 and the anchors' 3-sigma ellipses (the xy shadows of the ellipsoids of paper Fig. 8).
+
+Readability rules shared by every view (app.gui.plot_labels): anchors and tag stops are
+labelled, labels never cover each other, the legend sits under the plot (never on the
+data), lengths are in metres, outliers have one colour (red) that nothing else uses, and
+ellipses drawn enlarged carry their factor in the legend and a scale bar.
 """
 
 from __future__ import annotations
@@ -13,16 +18,21 @@ import math
 import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import QTimer
-from PySide6.QtGui import QFont
+
+from app.gui.plot_labels import EllipseScaleBar, Labels, legend_below, place_labels
 
 REDRAW_MS = 40  # 25 Hz
+OUTLIER_COLOUR = "#c62828"
 #: Residual classes of the ranging graph: (limit in sigmas, colour, label).
 RESIDUAL_CLASSES = ((2.0, "#2e7d32", "residual within 2 sigma"),
                     (3.0, "#f9a825", "residual 2 to 3 sigma"),
-                    (math.inf, "#c62828", "beyond 3 sigma (outlier)"))
+                    (math.inf, OUTLIER_COLOUR, "outlier: beyond 3 sigma"))
+#: The largest ellipse is drawn about this share of the plot's extent across.
+ELLIPSE_SHARE = 0.05
 ANCHOR_COLOUR = "#1565c0"
 STOP_COLOUR = "#6a1b9a"
-ELLIPSE_COLOUR = "#d84315"
+#: Ellipses: near black (with a white halo on the heatmap), never the outliers' red.
+ELLIPSE_COLOUR = "#212121"
 pg.setConfigOptions(antialias=True, background="w", foreground="#202020")
 
 
@@ -36,31 +46,92 @@ def ellipse_points(center, semi_axes, angle, n: int = 48, scale: float = 1.0) ->
     return np.column_stack([center[0] + x, center[1] + y])
 
 
-class _View(pg.PlotWidget):
-    """A PlotWidget with metre axes, an aspect lock and the redraw timer."""
+def enlargement(largest_semi_axis_m: float, extent_m: float) -> float:
+    """A 1-2-5 factor >= 1 that draws the largest ellipse about ELLIPSE_SHARE of a plot
+    ``extent_m`` wide across."""
+    if not largest_semi_axis_m > 0 or not extent_m > 0:
+        return 1.0
+    raw = ELLIPSE_SHARE * extent_m / (2 * largest_semi_axis_m)
+    if raw <= 1.5:
+        return 1.0
+    mag = 10 ** math.floor(math.log10(raw))
+    return float(next(f * mag for f in (5, 2, 1) if f * mag <= raw))
 
-    def __init__(self, title: str, xlabel: str, ylabel: str, parent=None) -> None:
+
+def stop_names(stop_ids, n: int) -> list[str]:
+    """Short labels of tag stops: "3" for "T1@3" when one tag made every stop, else the id;
+    numbered 1..n when the ids are not known."""
+    ids = [str(s) for s in stop_ids] if stop_ids is not None else []
+    if len(ids) != n:
+        return [str(k + 1) for k in range(n)]
+    tags = {s.split("@")[0] for s in ids if "@" in s}
+    if len(tags) == 1 and all("@" in s for s in ids):
+        return [s.split("@", 1)[1] for s in ids]
+    return ids
+
+
+def extent(xy) -> float:
+    """The larger side [m] of the box around some points (0 for fewer than two)."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    return float(np.ptp(xy, axis=0).max()) if len(xy) > 1 else 0.0
+
+
+def ellipse_polyline(centres_xy, axes, angles, scale: float) -> np.ndarray:
+    """All ellipses as one NaN-separated (m, 2) polyline."""
+    pts = []
+    for c, ax, ang in zip(centres_xy, axes, angles):
+        pts.append(ellipse_points(c, ax, ang, scale=scale))
+        pts.append(np.full((1, 2), np.nan))
+    return np.vstack(pts) if pts else np.zeros((0, 2))
+
+
+class _View(pg.PlotWidget):
+    """A PlotWidget with metre axes, an aspect lock, labels, a legend below and the timer."""
+
+    def __init__(self, title: str, xlabel: str, ylabel: str, parent=None, legend_columns: int = 3) -> None:
         super().__init__(parent)
         self.setTitle(title, size="10pt")
         self.setLabel("bottom", xlabel)
         self.setLabel("left", ylabel)
+        for side in ("bottom", "left"):
+            self.getAxis(side).enableAutoSIPrefix(False)
         self.setAspectLocked(True)
         self.showGrid(x=True, y=True, alpha=0.15)
         self.setMenuEnabled(False)
+        self.legend = legend_below(self.getPlotItem(), legend_columns)
+        self.anchor_labels = Labels(self.getPlotItem(), ANCHOR_COLOUR)
+        self.stop_labels = Labels(self.getPlotItem(), STOP_COLOUR, point_size=8, bold=False)
+        self.scale_bar = EllipseScaleBar(self.getViewBox())
         self._dirty = False
-        self._labels: list[pg.TextItem] = []
+        self._relabel = False
+        vb = self.getViewBox()
+        vb.sigResized.connect(self._needs_labels)
+        vb.sigRangeChanged.connect(self._needs_labels)
         self.timer = QTimer(self)
         self.timer.setInterval(REDRAW_MS)
         self.timer.timeout.connect(self._tick)
         self.timer.start()
         self.redraws = 0
 
+    def _needs_labels(self, *args) -> None:
+        self._relabel = True
+
     def _tick(self) -> None:
         if self._dirty:
             self._dirty = False
             self.redraws += 1
             self.redraw()
-            self.getViewBox().autoRange(padding=0.08)
+            self.getViewBox().autoRange(padding=0.1)
+            self._relabel = True
+        if self._relabel:
+            self._relabel = False
+            self.scale_bar.update_bar()
+            self.place()
+
+    def place(self) -> None:
+        """Put the labels where they cover nothing (after a redraw, a resize or a zoom)."""
+        place_labels(self.getPlotItem(), [self.anchor_labels, self.stop_labels],
+                     avoid=[self.scale_bar.scene_rect()])
 
     def redraw(self) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -68,27 +139,9 @@ class _View(pg.PlotWidget):
     def stop(self) -> None:
         self.timer.stop()
 
-    def _set_labels(self, names, xy, colour: str) -> None:
-        for item in self._labels:
-            self.removeItem(item)
-        self._labels = []
-        font = QFont()
-        font.setPointSize(9)
-        font.setBold(True)
-        placed: list[tuple[float, float]] = []
-        span = np.ptp(np.asarray(xy, dtype=float).reshape(-1, 2), axis=0) if len(names) else (1, 1)
-        for name, (x, y) in zip(names, xy):
-            # a label that would sit on another one goes to the other side of its point
-            near = any(abs(x - px) < 0.06 * max(span[0], 1) and abs(y - py) < 0.08 * max(span[1], 1)
-                       for px, py in placed)
-            placed.append((x, y))
-            t = pg.TextItem(name, color=colour, anchor=(1.15, -0.1) if near else (-0.15, 1.1),
-                            fill=pg.mkBrush(255, 255, 255, 210))
-            t.setFont(font)
-            t.setZValue(20)
-            t.setPos(float(x), float(y))
-            self.addItem(t)
-            self._labels.append(t)
+    def text_items(self) -> list[pg.TextItem]:
+        """The labels on the plot now (for the readability checks)."""
+        return self.anchor_labels.items + self.stop_labels.items
 
 
 class FloorPlanView(_View):
@@ -97,8 +150,6 @@ class FloorPlanView(_View):
     def __init__(self, title: str = "Floor plan (x-y)", parent=None) -> None:
         super().__init__(title, "x [m]", "y [m]", parent)
         self.base_title = title
-        self.addLegend(offset=(8, 8), labelTextSize="8pt", brush=pg.mkBrush(255, 255, 255, 215),
-                       pen=pg.mkPen("#bdbdbd"))
         self._edges = []
         for _, colour, label in RESIDUAL_CLASSES:
             item = pg.PlotDataItem(pen=pg.mkPen(colour, width=1.6), connect="pairs", name=label)
@@ -107,25 +158,28 @@ class FloorPlanView(_View):
         self._plain = pg.PlotDataItem(pen=pg.mkPen("#9e9e9e", width=1), connect="pairs")
         self.addItem(self._plain)
         self._ellipses = pg.PlotDataItem(pen=pg.mkPen(ELLIPSE_COLOUR, width=1.5), connect="finite",
-                                         name="anchor 3-sigma (enlarged)")
+                                         name="anchor 3-sigma ellipse")
         self.addItem(self._ellipses)
         self._stops = pg.ScatterPlotItem(size=9, pen=pg.mkPen("w"), brush=pg.mkBrush(STOP_COLOUR),
-                                         symbol="o", name="tag stops")
+                                         symbol="o", name="tag stop (number)")
         self.addItem(self._stops)
         self._anchors = pg.ScatterPlotItem(size=11, pen=pg.mkPen("w", width=1.2),
-                                           brush=pg.mkBrush(ANCHOR_COLOUR), symbol="t1", name="anchors")
+                                           brush=pg.mkBrush(ANCHOR_COLOUR), symbol="t1", name="anchor")
         self.addItem(self._anchors)
         self.anchor_ids: tuple[str, ...] = ()
+        self.stop_ids: tuple[str, ...] | None = None
         self.anchors_m = np.zeros((0, 3))
         self.stops_m = np.zeros((0, 3))
         self.edges: list[tuple[np.ndarray, np.ndarray, float]] = []
         self.ell: tuple = ()
         self.ellipse_scale = 1.0
 
-    def set_positions(self, anchor_ids, anchors_m, stops_m) -> None:
+    def set_positions(self, anchor_ids, anchors_m, stops_m, stop_ids=None) -> None:
+        """Anchors (ids, (k, 3) [m]) and tag stops ((n, 3) [m], their ids if known)."""
         self.anchor_ids = tuple(anchor_ids)
         self.anchors_m = np.asarray(anchors_m, dtype=float).reshape(-1, 3)
         self.stops_m = np.asarray(stops_m, dtype=float).reshape(-1, 3)
+        self.stop_ids = tuple(stop_ids) if stop_ids is not None else None
         self._dirty = True
 
     def set_edges(self, edges) -> None:
@@ -134,13 +188,14 @@ class FloorPlanView(_View):
         self._dirty = True
 
     def set_ellipses(self, centers, axes, angles, scale: float | None = None) -> None:
-        """3-sigma ellipses (xy semi-axes (k, 2) [m], angles (k,) [rad]); enlarged so that the
-        largest is about 0.4 m across unless ``scale`` is given."""
+        """3-sigma ellipses (xy semi-axes (k, 2) [m], angles (k,) [rad]); enlarged by a 1-2-5
+        factor to be seen on the plan (see ``enlargement``) unless ``scale`` is given."""
         axes = np.asarray(axes, dtype=float).reshape(-1, 2)
+        centers = np.asarray(centers, dtype=float).reshape(-1, 3)
+        big = float(axes.max()) if axes.size else 0.0
         if scale is None:
-            big = float(axes.max()) if axes.size else 0.0
-            scale = max(1.0, round(0.5 / big)) if big > 0 else 1.0
-        self.ell = (np.asarray(centers, dtype=float).reshape(-1, 3), axes, np.asarray(angles, dtype=float))
+            scale = enlargement(big, extent(centers[:, :2]))
+        self.ell = (centers, axes, np.asarray(angles, dtype=float))
         self.ellipse_scale = scale
         self._dirty = True
 
@@ -148,7 +203,8 @@ class FloorPlanView(_View):
         a = self.anchors_m
         self._anchors.setData(a[:, 0], a[:, 1])
         self._stops.setData(self.stops_m[:, 0], self.stops_m[:, 1])
-        self._set_labels(self.anchor_ids, a[:, :2], ANCHOR_COLOUR)
+        self.anchor_labels.set(self.anchor_ids, a[:, :2])
+        self.stop_labels.set(stop_names(self.stop_ids, len(self.stops_m)), self.stops_m[:, :2])
         buckets = [[] for _ in RESIDUAL_CLASSES]
         plain = []
         for p, q, z in self.edges:
@@ -162,50 +218,61 @@ class FloorPlanView(_View):
             item.setData(arr[:, 0], arr[:, 1])
         arr = np.array(plain).reshape(-1, 2)
         self._plain.setData(arr[:, 0], arr[:, 1])
-        pts = []
+        arr = np.zeros((0, 2))
+        big = 0.0
         if self.ell:
-            for c, ax, ang in zip(*self.ell):
-                pts.append(ellipse_points(c, ax, ang, scale=self.ellipse_scale))
-                pts.append(np.full((1, 2), np.nan))
-        arr = np.vstack(pts) if pts else np.zeros((0, 2))
+            c, ax, ang = self.ell
+            arr = ellipse_polyline(c[:, :2], ax, ang, self.ellipse_scale)
+            big = float(ax.max()) if ax.size else 0.0
         self._ellipses.setData(arr[:, 0], arr[:, 1])
-        if self.ell and self.ellipse_scale > 1:
-            self.setTitle(f"{self.base_title}; 3-sigma ellipses {self.ellipse_scale:g}x enlarged",
-                          size="10pt")
+        name = ("anchor 3-sigma ellipse" if self.ellipse_scale <= 1
+                else f"anchor 3-sigma ellipse, {self.ellipse_scale:g}x enlarged")
+        self.legend.getLabel(self._ellipses).setText(name)
+        self.scale_bar.set_scale(self.ellipse_scale, big)
 
 
 class ElevationView(_View):
     """Side view (x-z): anchors, tag stops and the anchors' 3-sigma ellipses in x-z."""
 
     def __init__(self, title: str = "Elevation (x-z)", parent=None) -> None:
-        super().__init__(title, "x [m]", "z [m]", parent)
-        self._ellipses = pg.PlotDataItem(pen=pg.mkPen(ELLIPSE_COLOUR, width=1.5), connect="finite")
+        super().__init__(title, "x [m]", "z [m]", parent, legend_columns=2)
+        self._ellipses = pg.PlotDataItem(pen=pg.mkPen(ELLIPSE_COLOUR, width=1.5), connect="finite",
+                                         name="anchor 3-sigma ellipse")
         self.addItem(self._ellipses)
-        self._stops = pg.ScatterPlotItem(size=8, pen=pg.mkPen("w"), brush=pg.mkBrush(STOP_COLOUR))
+        self._stops = pg.ScatterPlotItem(size=8, pen=pg.mkPen("w"), brush=pg.mkBrush(STOP_COLOUR),
+                                         name="tag stop")
         self.addItem(self._stops)
         self._anchors = pg.ScatterPlotItem(size=12, pen=pg.mkPen("w", width=1.5),
-                                           brush=pg.mkBrush(ANCHOR_COLOUR), symbol="t1")
+                                           brush=pg.mkBrush(ANCHOR_COLOUR), symbol="t1", name="anchor")
         self.addItem(self._anchors)
         self.setAspectLocked(False)
         self.data = None
+        self.ellipse_scale = 1.0
 
-    def set_data(self, anchor_ids, anchors_m, stops_m, xz_axes, xz_angles) -> None:
+    def set_data(self, anchor_ids, anchors_m, stops_m, xz_axes, xz_angles, stop_ids=None) -> None:
         self.data = (tuple(anchor_ids), np.asarray(anchors_m, dtype=float).reshape(-1, 3),
                      np.asarray(stops_m, dtype=float).reshape(-1, 3),
-                     np.asarray(xz_axes, dtype=float).reshape(-1, 2), np.asarray(xz_angles, dtype=float))
+                     np.asarray(xz_axes, dtype=float).reshape(-1, 2), np.asarray(xz_angles, dtype=float),
+                     tuple(stop_ids) if stop_ids is not None else None)
         self._dirty = True
 
+    def place(self) -> None:
+        # stop labels would crowd a side view where stops share heights: anchors only
+        place_labels(self.getPlotItem(), [self.anchor_labels],
+                     markers_xy=[self.data[2][:, [0, 2]]] if self.data else (),
+                     avoid=[self.scale_bar.scene_rect()])
+
     def redraw(self) -> None:
-        ids, a, st, axes, ang = self.data
+        ids, a, st, axes, ang, _ = self.data
         self._anchors.setData(a[:, 0], a[:, 2])
         self._stops.setData(st[:, 0], st[:, 2])
-        self._set_labels(ids, a[:, [0, 2]], ANCHOR_COLOUR)
+        self.anchor_labels.set(ids, a[:, [0, 2]])
         big = float(axes.max()) if axes.size else 0.0
-        scale = max(1.0, round(0.25 / big)) if big > 0 else 1.0
-        pts = []
-        for c, ax, t in zip(a, axes, ang):
-            pts.append(ellipse_points((c[0], c[2]), ax, t, scale=scale))
-            pts.append(np.full((1, 2), np.nan))
-        arr = np.vstack(pts) if pts else np.zeros((0, 2))
+        # the axes are not to the same scale here: the shorter side bounds the enlargement
+        pts = np.vstack([a[:, [0, 2]], st[:, [0, 2]]])
+        self.ellipse_scale = scale = enlargement(big, min(np.ptp(pts, axis=0)) if len(pts) > 1 else 0.0)
+        arr = ellipse_polyline(a[:, [0, 2]], axes, ang, scale)
         self._ellipses.setData(arr[:, 0], arr[:, 1])
-        self.setTitle(f"Elevation (x-z), 3-sigma ellipses {scale:g}x enlarged", size="10pt")
+        name = "anchor 3-sigma ellipse" if scale <= 1 else f"anchor 3-sigma ellipse, {scale:g}x"
+        self.legend.getLabel(self._ellipses).setText(name)
+        self.scale_bar.set_scale(scale, big)

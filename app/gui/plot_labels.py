@@ -1,0 +1,209 @@
+"""Readable annotations for the pyqtgraph views: labels that never sit on each other, a
+legend outside the data, and a scale bar for enlarged ellipses.
+
+Labels are placed in pixels (scene coordinates) after the view's range is known: each label
+tries eight positions around its point at growing distances and takes the first one that
+overlaps no label placed before, no marker and stays inside the plot; points closer than a
+few pixels share one label ("A1, A4"). The views call :func:`place_labels` on every redraw
+and whenever the view is resized or its range changes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyqtgraph as pg
+from PySide6.QtCore import QPointF, QRectF
+from PySide6.QtGui import QFont
+
+#: Markers are kept clear of labels by this many pixels around their centre.
+MARKER_PX = 7.0
+#: Points closer than this [px] share one label.
+MERGE_PX = 9.0
+#: Distances [px] of a label's corner from its point, tried in turn.
+GAPS_PX = (3.0, 12.0, 24.0, 40.0)
+
+
+def label_font(point_size: int = 9, bold: bool = True) -> QFont:
+    font = QFont()
+    font.setPointSize(point_size)
+    font.setBold(bold)
+    return font
+
+
+def _candidates(p: QPointF, w: float, h: float):
+    """Rectangles of a w x h label around point p, nearest first."""
+    for d in GAPS_PX:
+        for dx, dy in ((d, -d - h), (-d - w, -d - h), (d, d), (-d - w, d),
+                       (d + 2, -h / 2), (-d - 2 - w, -h / 2), (-w / 2, -d - 2 - h), (-w / 2, d + 2)):
+            yield QRectF(p.x() + dx, p.y() + dy, w, h)
+
+
+def _overlap(r: QRectF, others) -> float:
+    area = 0.0
+    for o in others:
+        i = r.intersected(o)
+        if not i.isEmpty():
+            area += i.width() * i.height()
+    return area
+
+
+def merge_close(names, xy_px: np.ndarray) -> list[tuple[str, int]]:
+    """[(label text, index of the point it is drawn at)]: points within MERGE_PX share one."""
+    out: list[tuple[list[str], int]] = []
+    for k, name in enumerate(names):
+        for group in out:
+            if np.hypot(*(xy_px[k] - xy_px[group[1]])) < MERGE_PX:
+                group[0].append(name)
+                break
+        else:
+            out.append(([name], k))
+    return [(", ".join(g), k) for g, k in out]
+
+
+class Labels:
+    """A set of TextItems for named points of one plot, placed without overlaps."""
+
+    def __init__(self, plot: pg.PlotItem, colour: str, fill=None, point_size: int = 9,
+                 bold: bool = True) -> None:
+        self.plot = plot
+        self.colour = colour
+        self.fill = fill if fill is not None else pg.mkBrush(255, 255, 255, 215)
+        self.font = label_font(point_size, bold)
+        self.items: list[pg.TextItem] = []
+        self.names: list[str] = []
+        self.xy = np.zeros((0, 2))
+
+    def set(self, names, xy) -> None:
+        self.names = [str(n) for n in names]
+        self.xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+
+    def clear(self) -> None:
+        for t in self.items:
+            self.plot.removeItem(t)
+        self.items = []
+
+
+def place_labels(plot: pg.PlotItem, groups: list[Labels], markers_xy=(), avoid=()) -> None:
+    """Redraw every group's labels at free places (see module docstring).
+
+    ``markers_xy``: further data points [(n, 2) arrays] that labels must not cover;
+    ``avoid``: scene rectangles (a scale bar) they must not cover either.
+    """
+    vb = plot.getViewBox()
+    bounds = vb.sceneBoundingRect()
+    marks = []
+    for g in groups:
+        for x, y in g.xy:
+            marks.append(vb.mapViewToScene(QPointF(float(x), float(y))))
+    for arr in markers_xy:
+        for x, y in np.asarray(arr, dtype=float).reshape(-1, 2):
+            if math.isfinite(x) and math.isfinite(y):
+                marks.append(vb.mapViewToScene(QPointF(float(x), float(y))))
+    blocked = [QRectF(m.x() - MARKER_PX, m.y() - MARKER_PX, 2 * MARKER_PX, 2 * MARKER_PX)
+               for m in marks]
+    placed: list[QRectF] = [QRectF(r) for r in avoid]
+    for g in groups:
+        g.clear()
+        if not g.names:
+            continue
+        px = np.array([[q.x(), q.y()] for q in
+                       (vb.mapViewToScene(QPointF(float(x), float(y))) for x, y in g.xy)])
+        for text, k in merge_close(g.names, px):
+            t = pg.TextItem(text, color=g.colour, anchor=(0, 0), fill=g.fill)
+            t.setFont(g.font)
+            t.setZValue(30)
+            size = t.textItem.boundingRect()
+            w, h = size.width(), size.height()
+            p = QPointF(px[k, 0], px[k, 1])
+            own = QRectF(p.x() - MARKER_PX, p.y() - MARKER_PX, 2 * MARKER_PX, 2 * MARKER_PX)
+            others = [b for b in blocked if b != own]
+            best, best_cost = None, math.inf
+            for r in _candidates(p, w, h):
+                outside = 0.0 if bounds.contains(r) else w * h
+                cost = 4 * _overlap(r, placed) + _overlap(r, others) + outside
+                if cost < best_cost:
+                    best, best_cost = r, cost
+                if cost == 0:
+                    break
+            placed.append(best)
+            t.setPos(vb.mapSceneToView(best.topLeft()))
+            plot.addItem(t)
+            g.items.append(t)
+
+
+def legend_below(plot: pg.PlotItem, columns: int = 3, size: str = "8pt") -> pg.LegendItem:
+    """A legend in its own row under the x axis (never on the data); items added to the plot
+    with a ``name`` are entered automatically."""
+    legend = pg.LegendItem(offset=None, colCount=columns, labelTextSize=size, frame=False,
+                           horSpacing=6, verSpacing=-4)
+    plot.layout.addItem(legend, 4, 1)
+    plot.legend = legend
+    return legend
+
+
+def nice_length(target: float) -> float:
+    """The 1-2-5 number nearest below ``target`` (> 0)."""
+    mag = 10 ** math.floor(math.log10(target))
+    return next(f * mag for f in (5, 2, 1) if f * mag <= target * 1.0000001)
+
+
+def format_m(value_m: float) -> str:
+    """A length in metres with the digits it needs (0.02 m, 0.005 m, 1.5 m)."""
+    return f"{value_m:.3g} m"
+
+
+class EllipseScaleBar(pg.GraphicsObject):
+    """A bar in the lower right corner of a view: its length on screen is ``length_m`` of an
+    ellipse drawn ``factor`` x enlarged (so it is ``factor * length_m`` in plot units)."""
+
+    def __init__(self, vb: pg.ViewBox) -> None:
+        super().__init__()
+        self.vb = vb
+        self.length_m = 0.0
+        self.factor = 1.0
+        self.bar = pg.QtWidgets.QGraphicsRectItem(self)
+        self.bar.setPen(pg.mkPen("#212121"))
+        self.bar.setBrush(pg.mkBrush("#212121"))
+        self.text = pg.TextItem("", color="#212121", anchor=(1, 1), fill=pg.mkBrush(255, 255, 255, 215))
+        self.text.setParentItem(self)
+        self.text.setFont(label_font(8, False))
+        self.setZValue(40)
+        self.setParentItem(vb)
+        vb.sigRangeChanged.connect(self.update_bar)
+        vb.sigResized.connect(self.update_bar)
+        self.setVisible(False)
+
+    def boundingRect(self) -> QRectF:
+        return QRectF()
+
+    def scene_rect(self) -> QRectF:
+        """Where the bar and its text are, in scene coordinates (empty when hidden)."""
+        if not self.isVisible():
+            return QRectF()
+        r = self.bar.mapRectToScene(self.bar.rect())
+        return r.united(self.text.mapRectToScene(self.text.boundingRect()))
+
+    def paint(self, *args) -> None:
+        pass
+
+    def set_scale(self, factor: float, largest_axis_m: float) -> None:
+        """Show the bar for ellipses ``factor`` x enlarged whose largest semi-axis is given."""
+        self.factor = float(factor)
+        self.length_m = nice_length(largest_axis_m) if largest_axis_m > 0 else 0.0
+        self.setVisible(self.factor > 1 and self.length_m > 0)
+        self.update_bar()
+
+    def update_bar(self, *args) -> None:
+        if not self.isVisible():
+            return
+        px = self.vb.viewPixelSize()[0]
+        if not px > 0:
+            return
+        w_px = self.length_m * self.factor / px
+        rect = self.vb.boundingRect()
+        x1, y1 = rect.right() - 10, rect.bottom() - 10
+        self.bar.setRect(QRectF(x1 - w_px, y1 - 4, w_px, 4))
+        self.text.setText(f"ellipses {self.factor:g}x: bar = {format_m(self.length_m)}")
+        self.text.setPos(x1, y1 - 6)
