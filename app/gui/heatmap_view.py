@@ -17,7 +17,7 @@ import pyqtgraph as pg
 from PySide6.QtCore import QRectF, QTimer
 from PySide6.QtWidgets import QHBoxLayout, QLabel, QVBoxLayout, QWidget
 
-from app.gui.plot_labels import EllipseScaleBar, Labels, legend_below, place_labels
+from app.gui.plot_labels import EllipseScaleBar, Labels, fit_legend, legend_below, place_labels
 from app.gui.views import (ANCHOR_COLOUR, ELLIPSE_COLOUR, REDRAW_MS, STOP_COLOUR, ellipse_polyline,
                            enlargement, extent, stop_names)
 
@@ -61,9 +61,9 @@ class HeatmapView(QWidget):
         for side in ("bottom", "left"):
             self.plot.getAxis(side).enableAutoSIPrefix(False)
         self.plot.setMenuEnabled(False)
-        self.plot.setTitle("Predicted horizontal 3-sigma error of a tag (eq. 18)", size="10pt")
+        self.plot.setTitle("Predicted 3-sigma error of a tag (eq. 18)", size="10pt")
         pi = self.plot.getPlotItem()
-        self.legend = legend_below(pi, 4)
+        self.legend = legend_below(pi)
         self.image = pg.ImageItem()
         self.plot.addItem(self.image)
         self.halo = pg.PlotDataItem(pen=pg.mkPen("w", width=4.5), connect="finite")
@@ -92,7 +92,6 @@ class HeatmapView(QWidget):
         self.bar.setLabel("right", "3-sigma error [m]")
         self.bar.getAxis("right").enableAutoSIPrefix(False)
         self.bar.setMenuEnabled(False)
-        self.bar.setTitle("", size="8pt")
         self.bar_image = pg.ImageItem()
         self.bar.addItem(self.bar_image)
         self.caption = QLabel("waiting for the first solve with the survey ...")
@@ -149,6 +148,7 @@ class HeatmapView(QWidget):
             self._relabel = True
         if self._relabel and self.map is not None:
             self._relabel = False
+            fit_legend(self.legend, self.plot.width())
             self.scale_bar.update_bar()
             place_labels(self.plot.getPlotItem(), [self.anchor_labels, self.stop_labels],
                          avoid=[self.scale_bar.scene_rect()])
@@ -191,10 +191,11 @@ class HeatmapView(QWidget):
         self.bar_image.setRect(QRectF(0, lo, 1, hi - lo))
         self.bar.setYRange(lo, hi, padding=0)
         self.bar.setXRange(0, 1, padding=0)
-        self.bar.setTitle(f"top >= {hi:.3g} m" if self.clipped else "", size="8pt")
         worst = m.worst_sigma3_m
         best = float(np.nanmin(m.sigma3_m)) if np.isfinite(m.sigma3_m).any() else float("nan")
         self.caption.setText(
             f"At tag height z = {m.z_m:.2f} m: 3-sigma {best:.3f} to {worst:.3f} m over "
             f"{100 * m.covered:.0f} % of the floor. Brighter = less accurate: add an anchor there "
-            f"or record more tag stops. {self.note}")
+            "or record more tag stops."
+            + (f" The brightest colour means {hi:.3f} m or more." if self.clipped else "")
+            + f" {self.note}")

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import QPointF, QRectF
+from PySide6.QtCore import QPointF, QRectF, Qt
 from PySide6.QtGui import QFont
 
 #: Markers are kept clear of labels by this many pixels around their centre.
@@ -133,14 +133,44 @@ def place_labels(plot: pg.PlotItem, groups: list[Labels], markers_xy=(), avoid=(
             g.items.append(t)
 
 
-def legend_below(plot: pg.PlotItem, columns: int = 3, size: str = "8pt") -> pg.LegendItem:
+def legend_below(plot: pg.PlotItem, size: str = "8pt") -> pg.LegendItem:
     """A legend in its own row under the x axis (never on the data); items added to the plot
-    with a ``name`` are entered automatically."""
-    legend = pg.LegendItem(offset=None, colCount=columns, labelTextSize=size, frame=False,
+    with a ``name`` are entered automatically. One column until :func:`fit_legend` knows
+    how wide the plot is."""
+    legend = pg.LegendItem(offset=None, colCount=1, labelTextSize=size, frame=False,
                            horSpacing=6, verSpacing=-4)
+    # the legend must not widen the plot beyond its view: fit_legend sets the columns
+    legend.setMinimumWidth(10)
     plot.layout.addItem(legend, 4, 1)
     plot.legend = legend
     return legend
+
+
+def fit_legend(legend: pg.LegendItem, width_px: float) -> int:
+    """Lay the legend's entries out in as many columns as fit in ``width_px``; the count."""
+    items = legend.items
+    if not items:
+        return 0
+    gap = 14.0
+    widths = [s.boundingRect().width() + lab.item.boundingRect().width() + gap for s, lab in items]
+    n = len(items)
+    while n > 1:
+        cols = [max(widths[k::n]) for k in range(n)]
+        if sum(cols) <= width_px - 12:
+            break
+        n -= 1
+    if n != getattr(legend, "fitted_columns", None):
+        lay = legend.layout
+        for i in range(lay.count() - 1, -1, -1):
+            lay.removeAt(i)
+        for k, (sample, label) in enumerate(items):
+            lay.addItem(sample, k // n, 2 * (k % n), alignment=Qt.AlignmentFlag.AlignVCenter)
+            lay.addItem(label, k // n, 2 * (k % n) + 1)
+        legend.columnCount = n
+        legend.rowCount = -(-len(items) // n)
+        legend.fitted_columns = n
+        legend.updateSize()
+    return n
 
 
 def nice_length(target: float) -> float:

@@ -19,7 +19,7 @@ import numpy as np
 import pyqtgraph as pg
 from PySide6.QtCore import QTimer
 
-from app.gui.plot_labels import EllipseScaleBar, Labels, legend_below, place_labels
+from app.gui.plot_labels import EllipseScaleBar, Labels, fit_legend, legend_below, place_labels
 
 REDRAW_MS = 40  # 25 Hz
 OUTLIER_COLOUR = "#c62828"
@@ -88,7 +88,7 @@ def ellipse_polyline(centres_xy, axes, angles, scale: float) -> np.ndarray:
 class _View(pg.PlotWidget):
     """A PlotWidget with metre axes, an aspect lock, labels, a legend below and the timer."""
 
-    def __init__(self, title: str, xlabel: str, ylabel: str, parent=None, legend_columns: int = 3) -> None:
+    def __init__(self, title: str, xlabel: str, ylabel: str, parent=None) -> None:
         super().__init__(parent)
         self.setTitle(title, size="10pt")
         self.setLabel("bottom", xlabel)
@@ -98,7 +98,7 @@ class _View(pg.PlotWidget):
         self.setAspectLocked(True)
         self.showGrid(x=True, y=True, alpha=0.15)
         self.setMenuEnabled(False)
-        self.legend = legend_below(self.getPlotItem(), legend_columns)
+        self.legend = legend_below(self.getPlotItem())
         self.anchor_labels = Labels(self.getPlotItem(), ANCHOR_COLOUR)
         self.stop_labels = Labels(self.getPlotItem(), STOP_COLOUR, point_size=8, bold=False)
         self.scale_bar = EllipseScaleBar(self.getViewBox())
@@ -125,6 +125,7 @@ class _View(pg.PlotWidget):
             self._relabel = True
         if self._relabel:
             self._relabel = False
+            fit_legend(self.legend, self.width())
             self.scale_bar.update_bar()
             self.place()
 
@@ -235,7 +236,7 @@ class ElevationView(_View):
     """Side view (x-z): anchors, tag stops and the anchors' 3-sigma ellipses in x-z."""
 
     def __init__(self, title: str = "Elevation (x-z)", parent=None) -> None:
-        super().__init__(title, "x [m]", "z [m]", parent, legend_columns=2)
+        super().__init__(title, "x [m]", "z [m]", parent)
         self._ellipses = pg.PlotDataItem(pen=pg.mkPen(ELLIPSE_COLOUR, width=1.5), connect="finite",
                                          name="anchor 3-sigma ellipse")
         self.addItem(self._ellipses)

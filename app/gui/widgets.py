@@ -55,9 +55,10 @@ class ProgressRow(QWidget):
         self.bar.setRange(0, 1000)
         self.bar.setTextVisible(False)
         self.text = QLabel("")
-        self.text.setMinimumWidth(260)
+        self.text.setWordWrap(True)  # long messages (a pair left out of the fit) stay whole
+        self.text.setMinimumWidth(self.text.fontMetrics().horizontalAdvance("x" * 24))
         self.elapsed = QLabel("")
-        self.elapsed.setMinimumWidth(70)
+        self.elapsed.setMinimumWidth(self.elapsed.fontMetrics().horizontalAdvance(" 0000.0 s"))
         self.cancel = QPushButton("Cancel")
         self.cancel.clicked.connect(self.cancelled)
         lay = QHBoxLayout(self)

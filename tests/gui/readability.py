@@ -136,3 +136,48 @@ def text_item_problems(name: str, items) -> list[str]:
         if not frame.contains(t.mapRectToScene(t.boundingRect())):
             out.append(f"{name}: label '{t.textItem.toPlainText()}' sticks out of the plot")
     return out
+
+
+def sibling_problems(root: QWidget) -> list[str]:
+    """Visible widgets of one parent that sit on each other (a layout squeezed below the
+    minimum its contents need spills one widget over the next)."""
+    out = []
+    for parent in [root] + root.findChildren(QWidget):
+        if not _shown(parent):
+            continue
+        kids = [w for w in parent.children() if isinstance(w, QWidget) and _shown(w)
+                and not w.isWindow()]
+        for i in range(len(kids)):
+            for j in range(i + 1, len(kids)):
+                inter = kids[i].geometry().intersected(kids[j].geometry())
+                if inter.width() > SLACK_PX and inter.height() > SLACK_PX:
+                    out.append(f"{_name(kids[i])} and {_name(kids[j])} overlap by "
+                               f"{inter.width()} x {inter.height()} px")
+    return out
+
+
+def plot_problems(name: str, pw) -> list[str]:
+    """A pyqtgraph PlotWidget: its title fits, its legend is inside the widget and off the
+    data."""
+    if not _shown(pw):
+        return []
+    pi = pw.getPlotItem()
+    out = []
+    if pi.width() > pw.width() + SLACK_PX or pi.height() > pw.height() + SLACK_PX:
+        out.append(f"{name}: the plot ({pi.width():.0f} x {pi.height():.0f} px) is cut by its "
+                   f"widget ({pw.width()} x {pw.height()} px)")
+    title = pi.titleLabel
+    if title.isVisible() and title.text:
+        need = title.item.boundingRect().width()
+        if need > pi.width() + SLACK_PX:
+            out.append(f"{name}: title '{title.text}' is cut: needs {need:.0f} px, has {pi.width():.0f}")
+    legend = getattr(pi, "legend", None)
+    if legend is not None and legend.isVisible() and legend.items:
+        box = legend.sceneBoundingRect()
+        frame = type(box)(0, 0, pw.width(), pw.height())
+        if not frame.adjusted(-SLACK_PX, -SLACK_PX, SLACK_PX, SLACK_PX).contains(box):
+            out.append(f"{name}: the legend is cut by the widget's edge")
+        inter = box.intersected(pi.getViewBox().sceneBoundingRect())
+        if inter.width() > SLACK_PX and inter.height() > SLACK_PX:
+            out.append(f"{name}: the legend covers the data")
+    return out

@@ -20,12 +20,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pyqtgraph as pg
 
 from app.core import scenarios
 from app.core.flow import DeviceCal, PageId
 from app.gui.context import SolveOutcome
 from app.workflow import solver
-from tests.gui.readability import text_item_problems, widget_problems
+from tests.gui.readability import (plot_problems, sibling_problems, text_item_problems,
+                                   widget_problems)
 
 TAG = "T1"
 
@@ -130,9 +132,11 @@ def render(wizard, outcomes, size: tuple[int, int], out_dir: Path, tag: str) -> 
         _settle(app, 150)
         name = f"{int(pid):02d}-{pid.name.lower()}"
         wizard.grab().save(str(out_dir / f"{tag}-{name}.png"))
-        found = widget_problems(wizard)
+        found = widget_problems(wizard) + sibling_problems(wizard)
         for vname, view in plots_of(page).items():
             found += text_item_problems(vname, view.text_items())
+            for pw in ([view] if isinstance(view, pg.PlotWidget) else [view.plot, view.bar]):
+                found += plot_problems(vname, pw)
         problems[name] = found
     return problems
 
