@@ -82,7 +82,7 @@ class HeatmapView(QWidget):
         self.legend.addItem(self._grey, "grey: fewer than 3 anchors")
         self.anchor_labels = Labels(pi, "w", fill=pg.mkBrush(ANCHOR_COLOUR))
         self.stop_labels = Labels(pi, STOP_COLOUR, point_size=8, bold=False)
-        self.scale_bar = EllipseScaleBar(pi.getViewBox())
+        self.scale_bar = EllipseScaleBar(pi)
         self.bar = pg.PlotWidget()
         self.bar.setFixedWidth(96)
         self.bar.setMouseEnabled(False, False)
@@ -148,10 +148,9 @@ class HeatmapView(QWidget):
             self._relabel = True
         if self._relabel and self.map is not None:
             self._relabel = False
-            fit_legend(self.legend, self.plot.width())
+            fit_legend(self.legend, self.plot.getViewBox().width())
             self.scale_bar.update_bar()
-            place_labels(self.plot.getPlotItem(), [self.anchor_labels, self.stop_labels],
-                         avoid=[self.scale_bar.scene_rect()])
+            place_labels(self.plot.getPlotItem(), [self.anchor_labels, self.stop_labels])
 
     def stop(self) -> None:
         self.timer.stop()

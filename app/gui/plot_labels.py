@@ -33,11 +33,11 @@ def label_font(point_size: int = 9, bold: bool = True) -> QFont:
 
 
 def _candidates(p: QPointF, w: float, h: float):
-    """Rectangles of a w x h label around point p, nearest first."""
+    """(distance [px], rectangle) of a w x h label around point p, nearest first."""
     for d in GAPS_PX:
         for dx, dy in ((d, -d - h), (-d - w, -d - h), (d, d), (-d - w, d),
                        (d + 2, -h / 2), (-d - 2 - w, -h / 2), (-w / 2, -d - 2 - h), (-w / 2, d + 2)):
-            yield QRectF(p.x() + dx, p.y() + dy, w, h)
+            yield d, QRectF(p.x() + dx, p.y() + dy, w, h)
 
 
 def _overlap(r: QRectF, others) -> float:
@@ -120,9 +120,11 @@ def place_labels(plot: pg.PlotItem, groups: list[Labels], markers_xy=(), avoid=(
             own = QRectF(p.x() - MARKER_PX, p.y() - MARKER_PX, 2 * MARKER_PX, 2 * MARKER_PX)
             others = [b for b in blocked if b != own]
             best, best_cost = None, math.inf
-            for r in _candidates(p, w, h):
-                outside = 0.0 if bounds.contains(r) else w * h
-                cost = 4 * _overlap(r, placed) + _overlap(r, others) + outside
+            for gap, r in _candidates(p, w, h):
+                outside = 0.0 if bounds.contains(r) else 4 * w * h
+                # a label far from its point is read as another point's: distance costs too
+                cost = (4 * _overlap(r, placed) + 0.5 * _overlap(r, others) + outside
+                        + 8.0 * (gap - GAPS_PX[0]))
                 if cost < best_cost:
                     best, best_cost = r, cost
                 if cost == 0:
@@ -147,16 +149,17 @@ def legend_below(plot: pg.PlotItem, size: str = "8pt") -> pg.LegendItem:
 
 
 def fit_legend(legend: pg.LegendItem, width_px: float) -> int:
-    """Lay the legend's entries out in as many columns as fit in ``width_px``; the count."""
+    """Lay the legend's entries out in as many columns as fit in ``width_px`` (the width of
+    the plot's view box, which the legend sits under); the count."""
     items = legend.items
     if not items:
         return 0
-    gap = 14.0
+    gap = 2 * legend.layout.horizontalSpacing() + 8
     widths = [s.boundingRect().width() + lab.item.boundingRect().width() + gap for s, lab in items]
     n = len(items)
     while n > 1:
         cols = [max(widths[k::n]) for k in range(n)]
-        if sum(cols) <= width_px - 12:
+        if sum(cols) <= width_px - 4:
             break
         n -= 1
     if n != getattr(legend, "fitted_columns", None):
@@ -184,45 +187,37 @@ def format_m(value_m: float) -> str:
     return f"{value_m:.3g} m"
 
 
-class EllipseScaleBar(pg.GraphicsObject):
-    """A bar in the lower right corner of a view: its length on screen is ``length_m`` of an
-    ellipse drawn ``factor`` x enlarged (so it is ``factor * length_m`` in plot units)."""
+class EllipseScaleBar(pg.GraphicsWidget):
+    """A row under the plot's legend: a bar as long on screen as ``length_m`` of an ellipse
+    drawn ``factor`` x enlarged, and the words for it. Hidden when the ellipses are to scale.
+    """
 
-    def __init__(self, vb: pg.ViewBox) -> None:
+    HEIGHT_PX = 18
+
+    def __init__(self, plot: pg.PlotItem) -> None:
         super().__init__()
-        self.vb = vb
+        self.vb = plot.getViewBox()
         self.length_m = 0.0
         self.factor = 1.0
-        self.bar = pg.QtWidgets.QGraphicsRectItem(self)
-        self.bar.setPen(pg.mkPen("#212121"))
-        self.bar.setBrush(pg.mkBrush("#212121"))
-        self.text = pg.TextItem("", color="#212121", anchor=(1, 1), fill=pg.mkBrush(255, 255, 255, 215))
-        self.text.setParentItem(self)
-        self.text.setFont(label_font(8, False))
-        self.setZValue(40)
-        self.setParentItem(vb)
-        vb.sigRangeChanged.connect(self.update_bar)
-        vb.sigResized.connect(self.update_bar)
+        self.font = label_font(8, False)
+        self.text = ""
+        self.bar_px = 0.0
+        self.setMinimumWidth(10)
+        self.setMaximumHeight(self.HEIGHT_PX)
+        self.setMinimumHeight(self.HEIGHT_PX)
+        plot.layout.addItem(self, 5, 1)
+        self.vb.sigRangeChanged.connect(self.update_bar)
+        self.vb.sigResized.connect(self.update_bar)
         self.setVisible(False)
-
-    def boundingRect(self) -> QRectF:
-        return QRectF()
-
-    def scene_rect(self) -> QRectF:
-        """Where the bar and its text are, in scene coordinates (empty when hidden)."""
-        if not self.isVisible():
-            return QRectF()
-        r = self.bar.mapRectToScene(self.bar.rect())
-        return r.united(self.text.mapRectToScene(self.text.boundingRect()))
-
-    def paint(self, *args) -> None:
-        pass
 
     def set_scale(self, factor: float, largest_axis_m: float) -> None:
         """Show the bar for ellipses ``factor`` x enlarged whose largest semi-axis is given."""
         self.factor = float(factor)
         self.length_m = nice_length(largest_axis_m) if largest_axis_m > 0 else 0.0
-        self.setVisible(self.factor > 1 and self.length_m > 0)
+        shown = self.factor > 1 and self.length_m > 0
+        self.setVisible(shown)
+        self.setMaximumHeight(self.HEIGHT_PX if shown else 0)
+        self.setMinimumHeight(self.HEIGHT_PX if shown else 0)
         self.update_bar()
 
     def update_bar(self, *args) -> None:
@@ -231,9 +226,24 @@ class EllipseScaleBar(pg.GraphicsObject):
         px = self.vb.viewPixelSize()[0]
         if not px > 0:
             return
-        w_px = self.length_m * self.factor / px
-        rect = self.vb.boundingRect()
-        x1, y1 = rect.right() - 10, rect.bottom() - 10
-        self.bar.setRect(QRectF(x1 - w_px, y1 - 4, w_px, 4))
-        self.text.setText(f"ellipses {self.factor:g}x: bar = {format_m(self.length_m)}")
-        self.text.setPos(x1, y1 - 6)
+        self.bar_px = self.length_m * self.factor / px
+        self.text = (f"= {format_m(self.length_m)} on the ellipses (drawn {self.factor:g}x "
+                     "enlarged)")
+        self.update()
+
+    def text_width_px(self) -> float:
+        """How wide the bar and its words are [px] (for the readability checks)."""
+        from PySide6.QtGui import QFontMetricsF
+
+        return 12 + self.bar_px + 6 + QFontMetricsF(self.font).horizontalAdvance(self.text)
+
+    def paint(self, p, *args) -> None:
+        if not self.text:
+            return
+        h = self.size().height()
+        p.setPen(pg.mkPen("#212121"))
+        p.setBrush(pg.mkBrush("#212121"))
+        p.drawRect(QRectF(12, h / 2 - 2, self.bar_px, 4))
+        p.setFont(self.font)
+        p.drawText(QRectF(12 + self.bar_px + 6, 0, max(self.size().width() - self.bar_px - 18, 1), h),
+                   int(Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignVCenter), self.text)

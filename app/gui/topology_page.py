@@ -232,7 +232,7 @@ class TopologyPage(FlowPage):
                          if o.coord is None)
         self.solve_label.setText(
             f"Solve {self.solves}: {out.rows} ranges over {out.data.n_rows} links in "
-            f"{out.seconds:.1f} s; one range scatters {out.sigma_one_m * 100:.1f} cm. "
+            f"{out.seconds:.1f} s; one range scatters {out.sigma_one_m:.3f} m. "
             f"Outliers (NLOS or reflections): {outl or 'none'}.")
         self.busy = self.current is not None or self.auto
         if not self.auto and self.current is None and self.k >= max(self.n_stops, MIN_TAG_STOPS):

@@ -120,8 +120,8 @@ class UncertaintyPage(FlowPage):
         sig = [np.sqrt(np.diag(res.marginals_m2[k])) for k, r in enumerate(res.roles) if r == "anchor"]
         worst = np.max(np.array(sig), axis=0) if sig else np.full(3, np.nan)
         self.status.setText(
-            f"sigma_UWB of one range {res.sigma_uwb_m * 100:.1f} cm. Worst anchor 1-sigma: "
-            f"x {worst[0] * 100:.1f}, y {worst[1] * 100:.1f}, z {worst[2] * 100:.1f} cm "
+            f"sigma_UWB of one range {res.sigma_uwb_m:.3f} m. Worst anchor 1-sigma: "
+            f"x {worst[0]:.3f}, y {worst[1]:.3f}, z {worst[2]:.3f} m "
             "(height is the least certain when anchors share a height).")
 
     def _failed(self, run_id: int, message: str) -> None:

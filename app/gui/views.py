@@ -101,7 +101,7 @@ class _View(pg.PlotWidget):
         self.legend = legend_below(self.getPlotItem())
         self.anchor_labels = Labels(self.getPlotItem(), ANCHOR_COLOUR)
         self.stop_labels = Labels(self.getPlotItem(), STOP_COLOUR, point_size=8, bold=False)
-        self.scale_bar = EllipseScaleBar(self.getViewBox())
+        self.scale_bar = EllipseScaleBar(self.getPlotItem())
         self._dirty = False
         self._relabel = False
         vb = self.getViewBox()
@@ -125,14 +125,13 @@ class _View(pg.PlotWidget):
             self._relabel = True
         if self._relabel:
             self._relabel = False
-            fit_legend(self.legend, self.width())
+            fit_legend(self.legend, self.getViewBox().width())
             self.scale_bar.update_bar()
             self.place()
 
     def place(self) -> None:
         """Put the labels where they cover nothing (after a redraw, a resize or a zoom)."""
-        place_labels(self.getPlotItem(), [self.anchor_labels, self.stop_labels],
-                     avoid=[self.scale_bar.scene_rect()])
+        place_labels(self.getPlotItem(), [self.anchor_labels, self.stop_labels])
 
     def redraw(self) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -260,8 +259,7 @@ class ElevationView(_View):
     def place(self) -> None:
         # stop labels would crowd a side view where stops share heights: anchors only
         place_labels(self.getPlotItem(), [self.anchor_labels],
-                     markers_xy=[self.data[2][:, [0, 2]]] if self.data else (),
-                     avoid=[self.scale_bar.scene_rect()])
+                     markers_xy=[self.data[2][:, [0, 2]]] if self.data else ())
 
     def redraw(self) -> None:
         ids, a, st, axes, ang, _ = self.data

@@ -180,4 +180,15 @@ def plot_problems(name: str, pw) -> list[str]:
         inter = box.intersected(pi.getViewBox().sceneBoundingRect())
         if inter.width() > SLACK_PX and inter.height() > SLACK_PX:
             out.append(f"{name}: the legend covers the data")
+        for _, label in legend.items:
+            need, room = label.item.boundingRect().width(), label.geometry().width()
+            if need > room + SLACK_PX:
+                out.append(f"{name}: legend entry '{label.text}' is cut: needs {need:.0f} px, "
+                           f"has {room:.0f}")
+    for k in range(pi.layout.count()):
+        item = pi.layout.itemAt(k)
+        if hasattr(item, "text_width_px") and item.isVisible():
+            need, room = item.text_width_px(), item.geometry().width()
+            if need > room + SLACK_PX:
+                out.append(f"{name}: '{item.text}' is cut: needs {need:.0f} px, has {room:.0f}")
     return out
