@@ -213,7 +213,8 @@ class EllipseScaleBar(pg.GraphicsWidget):
     def set_scale(self, factor: float, largest_axis_m: float) -> None:
         """Show the bar for ellipses ``factor`` x enlarged whose largest semi-axis is given."""
         self.factor = float(factor)
-        self.length_m = nice_length(largest_axis_m) if largest_axis_m > 0 else 0.0
+        # about as long as the largest ellipse is across
+        self.length_m = nice_length(2 * largest_axis_m) if largest_axis_m > 0 else 0.0
         shown = self.factor > 1 and self.length_m > 0
         self.setVisible(shown)
         self.setMaximumHeight(self.HEIGHT_PX if shown else 0)

@@ -28,7 +28,7 @@ RESIDUAL_CLASSES = ((2.0, "#2e7d32", "residual within 2 sigma"),
                     (3.0, "#f9a825", "residual 2 to 3 sigma"),
                     (math.inf, OUTLIER_COLOUR, "outlier: beyond 3 sigma"))
 #: The largest ellipse is drawn about this share of the plot's extent across.
-ELLIPSE_SHARE = 0.05
+ELLIPSE_SHARE = 0.1
 ANCHOR_COLOUR = "#1565c0"
 STOP_COLOUR = "#6a1b9a"
 #: Ellipses: near black (with a white halo on the heatmap), never the outliers' red.
