@@ -1,8 +1,9 @@
 """PNG of a localization-uncertainty map (``uwbc heatmap -o OUT.png``), drawn with QPainter.
 
 Colour map with a labelled colour bar in metres, axes in metres, anchors with their ids and
-3-sigma ellipses (xy shadow, enlarged by a stated factor when they would be too small to
-see), cells that see fewer than 3 anchors in neutral grey.
+3-sigma ellipses (xy shadow, near black on a white halo as in the wizard, enlarged by a
+stated factor when they would be too small to see), cells that see fewer than 3 anchors in
+neutral grey.
 """
 
 from __future__ import annotations
@@ -126,7 +127,7 @@ def render_png(path, grid, ellipses, relative: bool = False, width_px: int = 110
         p.setPen(QPen(QColor(255, 255, 255), 3))
         p.setBrush(Qt.BrushStyle.NoBrush)
         p.drawEllipse(QPointF(0, 0), max(a, 1.0), max(b, 1.0))
-        p.setPen(QPen(QColor(200, 30, 30), 1.6))
+        p.setPen(QPen(QColor(33, 33, 33), 1.6))  # as in the wizard: never the outliers' red
         p.drawEllipse(QPointF(0, 0), max(a, 1.0), max(b, 1.0))
         p.restore()
         p.setPen(QPen(QColor(0, 0, 0), 1.2))

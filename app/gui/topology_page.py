@@ -228,8 +228,9 @@ class TopologyPage(FlowPage):
         self.plan.set_edges(graph_edges(out))
         ids, centres, axes, angles = solver.xy_ellipses(res)
         self.plan.set_ellipses(centres, axes, angles)
-        outl = ", ".join(f"{o.from_id}-{o.to_id} ({o.residual_m:+.2f} m)" for o in res.outliers
-                         if o.coord is None)
+        listed = [f"{o.from_id}-{o.to_id} ({o.residual_m:+.2f} m)" for o in res.outliers
+                  if o.coord is None]
+        outl = ", ".join(listed[:6]) + (f" and {len(listed) - 6} more" if len(listed) > 6 else "")
         self.solve_label.setText(
             f"Solve {self.solves}: {out.rows} ranges over {out.data.n_rows} links in "
             f"{out.seconds:.1f} s; one range scatters {out.sigma_one_m:.3f} m. "

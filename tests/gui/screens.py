@@ -30,6 +30,8 @@ from tests.gui.readability import (plot_problems, sibling_problems, text_item_pr
                                    widget_problems)
 
 TAG = "T1"
+#: Where the simulator puts its pseudo-terminals (long paths, as on a real run).
+PORTS = "/tmp/uwbc-site-bwkx8zkt/ports"
 
 
 def hall_outcomes(seed: int = 4):
@@ -55,10 +57,10 @@ def _devices(sc):
     cfg = "ch5-prf64-p128-6800kbps"
     anchors = [d for d in sc.ids if d.startswith("A")]
     devs = tuple(DeviceStatus(id=d, role="anchor", eui64=f"DECA{k:012X}", firmware="aura-1.5.0",
-                              uwb_config=cfg, port=f"/dev/ttyACM{k}", board="DWM1001-DEV")
+                              uwb_config=cfg, port=f"{PORTS}/uwb-{d}", board="DWM1001-DEV")
                  for k, d in enumerate(anchors))
     return devs + (DeviceStatus(id=TAG, role="tag", eui64="DECA0000000000FF", firmware="aura-1.5.0",
-                                uwb_config=cfg, port="/dev/ttyACM9", board="DWM1001-DEV"),)
+                                uwb_config=cfg, port=f"{PORTS}/uwb-{TAG}", board="DWM1001-DEV"),)
 
 
 def _survey_rows(sc) -> list[list[str]]:
