@@ -13,6 +13,9 @@ from app.core.flow import TITLES, PageId, Verdict
 
 #: Pages re-read the session and their data this often [ms] (not once per message).
 REFRESH_MS = 200
+#: The verdict box lists this many notes; the others are in its tooltip (the plots keep
+#: their room at 1000 x 700).
+SHOWN_WARNINGS = 4
 
 
 class VerdictPanel(QLabel):
@@ -34,10 +37,13 @@ class VerdictPanel(QLabel):
         parts = []
         for b in v.blockers:
             parts.append(f"<div style='color:#b71c1c'>&#10007; {html.escape(b, quote=False)}</div>")
-        for w in v.warnings[:6]:
+        for w in v.warnings[:SHOWN_WARNINGS]:
             parts.append(f"<div style='color:#8d6e00'>&#9888; {html.escape(w, quote=False)}</div>")
-        if len(v.warnings) > 6:
-            parts.append(f"<div style='color:#8d6e00'>... and {len(v.warnings) - 6} more notes</div>")
+        more = len(v.warnings) - SHOWN_WARNINGS
+        if more > 0:
+            parts.append(f"<div style='color:#8d6e00'>... and {more} more "
+                         f"note{'s' if more > 1 else ''} (point here to read them all)</div>")
+        self.setToolTip("\n".join(v.warnings) if more > 0 else "")
         if v.ok:
             text = html.escape(ok_text, quote=False)
             parts.insert(0, f"<div style='color:#1b5e20'><b>&#10003; {text}</b></div>")
