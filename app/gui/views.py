@@ -157,6 +157,9 @@ class FloorPlanView(_View):
             self._edges.append(item)
         self._plain = pg.PlotDataItem(pen=pg.mkPen("#9e9e9e", width=1), connect="pairs")
         self.addItem(self._plain)
+        # outliers on top of the other links, the points on top of everything
+        self._edges[-1].setPen(pg.mkPen(OUTLIER_COLOUR, width=2.4))
+        self._edges[-1].setZValue(1)
         self._ellipses = pg.PlotDataItem(pen=pg.mkPen(ELLIPSE_COLOUR, width=1.5), connect="finite",
                                          name="anchor 3-sigma ellipse")
         self.addItem(self._ellipses)
@@ -166,6 +169,8 @@ class FloorPlanView(_View):
         self._anchors = pg.ScatterPlotItem(size=11, pen=pg.mkPen("w", width=1.2),
                                            brush=pg.mkBrush(ANCHOR_COLOUR), symbol="t1", name="anchor")
         self.addItem(self._anchors)
+        for z, item in enumerate((self._ellipses, self._stops, self._anchors), start=2):
+            item.setZValue(z)
         self.anchor_ids: tuple[str, ...] = ()
         self.stop_ids: tuple[str, ...] | None = None
         self.anchors_m = np.zeros((0, 3))

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import re
 
+from PySide6.QtCore import Qt
 from PySide6.QtGui import QTextDocument
 from PySide6.QtWidgets import (QAbstractButton, QCheckBox, QHeaderView, QLabel, QPushButton,
-                               QRadioButton, QStyle, QStyleOptionButton, QWidget)
+                               QRadioButton, QStyle, QStyleOptionButton, QTableView, QWidget)
 
 #: Pixels of slack before a text counts as clipped (rounding of font metrics).
 SLACK_PX = 1
@@ -99,6 +100,25 @@ def header_problems(h: QHeaderView) -> list[str]:
     return out
 
 
+def table_problems(t: QTableView) -> list[str]:
+    """Cells whose text does not fit their column (tables that elide on the left, such as
+    the ports' paths that keep their tail on purpose, are left out)."""
+    if t.textElideMode() != Qt.TextElideMode.ElideRight or t.model() is None:
+        return []
+    out = []
+    fm = t.fontMetrics()
+    model = t.model()
+    for r in range(model.rowCount()):
+        for c in range(model.columnCount()):
+            if t.isColumnHidden(c):
+                continue
+            text = str(model.data(model.index(r, c)) or "")
+            need = fm.horizontalAdvance(text) + 8  # the cell's padding
+            if text and need > t.columnWidth(c) + SLACK_PX:
+                out.append(f"table cell '{text}' is cut: needs {need} px, has {t.columnWidth(c)} px")
+    return out
+
+
 def widget_problems(root: QWidget) -> list[str]:
     """Every readability problem among the visible widgets under ``root``."""
     out = []
@@ -111,6 +131,8 @@ def widget_problems(root: QWidget) -> list[str]:
             out += label_problems(w)
         elif isinstance(w, QHeaderView):
             out += header_problems(w)
+        elif isinstance(w, QTableView):
+            out += table_problems(w)
     return out
 
 

@@ -117,7 +117,8 @@ def render(wizard, outcomes, size: tuple[int, int], out_dir: Path, tag: str) -> 
         wizard.restart()
         page = wizard.currentPage()
         if pid == PageId.DEVICE_CAL:
-            ctx.session.calibrations = {d.id: DeviceCal(d.id, 0.1 * k - 0.3, 0.02, "measured")
+            ctx.session.calibrations = {d.id: DeviceCal(d.id, 0.1 * k - 0.3, 0.02,
+                                                        "database" if k < 2 else "measured")
                                         for k, d in enumerate(ctx.session.devices[:5])}
         elif pid == PageId.TOPOLOGY:
             page.solve_run = -1  # as if the background solver had handed this over
