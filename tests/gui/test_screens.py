@@ -61,6 +61,13 @@ def test_every_page_is_readable(sim_wizard, outcomes, tmp_path, size):
     assert all(p.stat().st_size > 10_000 for p in pictures)
 
 
+def test_the_real_device_pages_are_readable_at_the_minimum_size(wizard, outcomes, tmp_path):
+    """Without a simulator: the port field on the connect page, "Record this pair", ..."""
+    problems = screens.render(wizard, outcomes, SIZES[1], tmp_path, "real")
+    assert not wizard.ctx.simulated
+    assert not {k: v for k, v in problems.items() if v}
+
+
 def test_the_views_show_what_the_solve_found(sim_wizard, outcomes, tmp_path):
     sc, rel, ali = outcomes
     screens.render(sim_wizard, outcomes, SIZES[1], tmp_path, "v")
