@@ -184,7 +184,7 @@ class HeatmapView(QWidget):
         self.legend.getLabel(self.ellipses).setText(
             "anchor 3-sigma ellipse" if scale <= 1 else f"anchor 3-sigma ellipse, {scale:g}x enlarged")
         self.scale_bar.set_scale(scale, big)
-        self.plot.getViewBox().autoRange(padding=0.04)
+        self.plot.getViewBox().autoRange(padding=0.04, items=[self.image, self.anchors, self.ellipses])
         grad = np.linspace(lo, hi, 256)[None, :]
         self.bar_image.setImage(np.transpose(colours(grad, lo, hi), (1, 0, 2)), autoLevels=False)
         self.bar_image.setRect(QRectF(0, lo, 1, hi - lo))

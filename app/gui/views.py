@@ -121,7 +121,8 @@ class _View(pg.PlotWidget):
             self._dirty = False
             self.redraws += 1
             self.redraw()
-            self.getViewBox().autoRange(padding=0.1)
+            # the data alone sets the range (not the labels of the previous placement)
+            self.getViewBox().autoRange(padding=0.1, items=self.data_items())
             self._relabel = True
         if self._relabel:
             self._relabel = False
@@ -135,6 +136,10 @@ class _View(pg.PlotWidget):
 
     def redraw(self) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
+
+    def data_items(self) -> list:
+        """The items whose extent the view's range follows."""
+        return [self._anchors, self._stops, self._ellipses]
 
     def stop(self) -> None:
         self.timer.stop()
