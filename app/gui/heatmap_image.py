@@ -148,7 +148,7 @@ def render_png(path, grid, ellipses, relative: bool = False, width_px: int = 110
     note = (f"anchor 3-sigma ellipses drawn {enlarge:g}x enlarged" if enlarge > 1
             else "anchor 3-sigma ellipses to scale")
     p.drawText(QRectF(left, 36, plot_w, 18), Qt.AlignmentFlag.AlignLeft,
-               f"{note}; radio range {grid.radio_range_m:g} m; grid step {step:g} m")
+               f"{note}; radio range {grid.radio_range_m:.1f} m; grid step {step:g} m")
     # colour bar
     bx, bw = left + plot_w + 30, 22
     bh = min(plot_h, 360)
