@@ -8,7 +8,7 @@ OUT    ?= out/demo
 # The demo's simulated devices are kept out of the user's real fleet database.
 DEMO_DB ?= out/demo-calibration.db
 
-.PHONY: venv run test bench clean system-deps
+.PHONY: venv run test bench clean system-deps dist dist-test
 
 venv: $(STAMP)
 
@@ -37,6 +37,20 @@ test: venv
 
 bench: venv
 	QT_QPA_PLATFORM=offscreen $(BIN)/python -m tests.bench
+
+# The PyInstaller one-folder bundle dist/uwbc/ and the Linux release archive (packaging/README.md).
+DIST_STAMP := $(VENV)/.dist-stamp
+$(DIST_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q --disable-pip-version-check -e '.[test,dist]'
+	@touch $(DIST_STAMP)
+
+dist: $(DIST_STAMP)
+	@PYTHON=$(BIN)/python ./packaging/build-dist.sh
+
+# Smoke test of the built bundle (not part of make test): version, headless commissioning of
+# the demo site, the wizard's autopilot offscreen, all from the unpacked release archive.
+dist-test: venv
+	@PYTHON=$(BIN)/python ./packaging/dist-test.sh
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .hypothesis

@@ -56,8 +56,11 @@ def _has_command(parser: argparse.ArgumentParser, name: str) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``uwbc``; returns the process exit code."""
-    parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv == ["--version"]:  # answered before the sub-commands (numpy, scipy) are imported
+        print(f"uwbc {__version__}")
+        return 0
+    parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.WARNING - 10 * min(args.verbose, 2),

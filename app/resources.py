@@ -23,3 +23,14 @@ RESOURCES = ROOT / "resources"
 CALIBRATION_DB = ROOT / "calibration_db"
 DEMO_SITE = RESOURCES / "sites" / "demo.json"
 DEMO_SURVEY = RESOURCES / "sites" / "demo_survey.csv"
+
+
+def uwbc_command() -> list[str]:
+    """The command line that starts this same ``uwbc`` in a child process.
+
+    From a source tree or a wheel: this interpreter with ``-m app``; from the PyInstaller
+    bundle (``sys.frozen``): the bundle's executable itself, which takes no interpreter flags.
+    """
+    if getattr(sys, "frozen", False):
+        return [sys.executable]
+    return [sys.executable, "-m", "app"]

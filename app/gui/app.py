@@ -9,6 +9,7 @@ folder and finishes.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -134,6 +135,9 @@ def run_wizard(site: str | None, db: str | None, autopilot: bool = False,
         pilot.start()
     wizard.finished.connect(lambda _: app.quit())
     wizard.show()
+    if os.environ.get("UWBC_QUIT_AFTER_FIRST_PAGE"):
+        # Start-up measurement (make bench, make dist-test): quit once the first page is painted.
+        QTimer.singleShot(0, app.quit)
     app.exec()
     wizard.shutdown()
     if pilot is not None:

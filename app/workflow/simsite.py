@@ -25,7 +25,7 @@ from app.core.site import Site, load_site
 from app.errors import InputError, LinkError
 from app.link.discovery import read_ports_file
 from app.link.sim.control import SimControl
-from app.resources import ROOT
+from app.resources import ROOT, uwbc_command
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ class SimulatedSite:
         sock = self._dir / "control.sock"
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(
             [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
-        cmd = [sys.executable, "-m", "app", "simulate", str(self.site_path), "--port-dir",
+        cmd = [*uwbc_command(), "simulate", str(self.site_path), "--port-dir",
                str(self._dir / "ports"), "--control", str(sock), "--ports-file", str(ports_file),
                "--speed", f"{self.speed:g}"]
         self._proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
