@@ -4,6 +4,8 @@
 at 2.5-3.2 m, tag stops at 0.8-1.5 m, every anchor-anchor and anchor-tag pair within radio
 range ranged, Gaussian noise, optional NLOS outliers (+0.3..+1.5 m on a fraction of pairs:
 every row of an NLOS pair carries the same excess), 4 surveyed corners.
+``industrial``: a realistic NLOS-heavy site (per-link errors, tag stops at one height, a flat
+survey, anchors below the tags, 2-140 rows per link).
 ``warehouse``: 200 anchors on a jittered 10 m grid over 200 x 100 m at 6-8 m, tag stops,
 30 m radio range, 4 surveyed corners.
 """
@@ -136,3 +138,90 @@ def warehouse(seed: int, n_tags: int = 400, nlos_fraction: float = 0.05, sigma_m
     return Scenario(name="warehouse", ids=tuple(ids), is_tag=is_tag, truth_m=truth,
                     ranges=ranges, survey=sv, sigma_uwb_m=sigma_m, sigma_ga_m=sigma_ga_m,
                     radio_range_m=radio_range_m, nlos_pairs=nlos, excess_m=excess)
+
+
+def industrial(seed: int, n_anchors: int = 16, n_tags: int = 14, nlos_fraction: float = 0.25,
+               link_sigma_m: float = 0.065, row_sigma_m: float = 0.026,
+               tag_height_m: float = 1.5, sigma_ga_m: float = 0.01,
+               radio_range_m: float = 40.0) -> Scenario:
+    """A realistic NLOS-heavy industrial site (issue 9), modelled on real halls.
+
+    36 x 24 m; ``n_anchors`` anchors on walls and pillars, most at 2.4-4.5 m but a quarter at
+    0.3-1.3 m (below the tag stops); 4 surveyed anchors nearly coplanar (heights within
+    +-0.08 m); ``n_tags`` tag stops all at ``tag_height_m`` (a tripod). Errors are per link:
+    every link has a persistent bias N(0, ``link_sigma_m``) (multipath, antenna delays), a
+    fraction ``nlos_fraction`` of links is NLOS with +0.3..3 m excess (log-uniform), 4 % of
+    links carry a small hidden excess +0.12..0.25 m that the geometry cannot reveal (counted
+    as NLOS); each link has 2-140 rows (log-uniform) scattering by ``row_sigma_m`` about the
+    link's value. ``nlos_pairs`` holds every link with an excess (the truly good links are the
+    others).
+    """
+    rng = np.random.default_rng(seed)
+    w, h = 36.0, 24.0
+    per_side = np.array_split(np.arange(n_anchors), 4)
+    xy = []
+    for side, idx in enumerate(per_side):
+        u = (np.arange(idx.size) + rng.uniform(0.2, 0.8, idx.size)) / idx.size
+        if side == 0:
+            xy += [[w * a, 0.3] for a in u]
+        elif side == 1:
+            xy += [[w - 0.3, h * a] for a in u]
+        elif side == 2:
+            xy += [[w * (1 - a), h - 0.3] for a in u]
+        else:
+            xy += [[0.3, h * (1 - a)] for a in u]
+    xy = np.array(xy)
+    # a few pillar anchors inside the hall
+    inner = rng.choice(n_anchors, size=max(1, n_anchors // 6), replace=False)
+    xy[inner] = np.column_stack([rng.uniform(8, w - 8, inner.size), rng.uniform(6, h - 6, inner.size)])
+    z = rng.uniform(2.4, 4.5, n_anchors)
+    surveyed = [0, per_side[1][0], per_side[2][0], per_side[3][0]]
+    base = rng.uniform(2.8, 3.6)
+    z[surveyed] = base + rng.uniform(-0.08, 0.08, 4)
+    others = np.setdiff1d(np.arange(n_anchors), surveyed)
+    low = rng.choice(others, size=max(1, n_anchors // 4), replace=False)
+    z[low] = rng.uniform(0.3, 1.3, low.size)
+    anchors = np.column_stack([xy, z])
+    tags = np.column_stack([rng.uniform(3.0, w - 3.0, n_tags), rng.uniform(3.0, h - 3.0, n_tags),
+                            np.full(n_tags, tag_height_m)])
+    ids = [f"A{k + 1}" for k in range(n_anchors)] + [f"T{k + 1}" for k in range(n_tags)]
+    truth = np.vstack([anchors, tags])
+    is_tag = np.array([False] * n_anchors + [True] * n_tags)
+    n = len(ids)
+    i, j = np.triu_indices(n, 1)
+    keep = ~(is_tag[i] & is_tag[j])
+    i, j = i[keep], j[keep]
+    d = np.linalg.norm(truth[i] - truth[j], axis=1)
+    inr = d <= radio_range_m
+    i, j, d = i[inr], j[inr], d[inr]
+    m = i.size
+    bias = rng.normal(0.0, link_sigma_m, m)
+    kind = rng.uniform(size=m)
+    nlos = kind < nlos_fraction
+    hidden = (kind >= nlos_fraction) & (kind < nlos_fraction + 0.04)
+    extra = np.zeros(m)
+    extra[nlos] = np.exp(rng.uniform(np.log(0.3), np.log(3.0), int(nlos.sum())))
+    extra[hidden] = rng.uniform(0.12, 0.25, int(hidden.sum()))
+    rows = np.round(np.exp(rng.uniform(np.log(2), np.log(140), m))).astype(int)
+    fi = np.where(is_tag[i], j, i)
+    ti = np.where(is_tag[i], i, j)
+    # links come in either direction, rows interleaved as a recorder would log them
+    flip = rng.uniform(size=m) < 0.3
+    fi, ti = np.where(flip, ti, fi), np.where(flip, fi, ti)
+    link = np.repeat(np.arange(m), rows)
+    r = (d + bias + extra)[link] + rng.normal(0.0, row_sigma_m, link.size)
+    r = np.maximum(r, 0.01)
+    # first-path attenuation of NLOS links (about 10 dB) in rssi - fp; LOS ~2 dB
+    order = rng.permutation(link.size)
+    link, r = link[order], r[order]
+    ranges = RangeData.from_rows([ids[k] for k in fi[link]], [ids[k] for k in ti[link]], r,
+                                 source="<synthetic ranges>")
+    bad = np.flatnonzero(nlos | hidden)
+    nl = frozenset((ids[fi[k]], ids[ti[k]]) for k in bad)
+    excess = {(ids[fi[k]], ids[ti[k]]): float(extra[k]) for k in bad}
+    sv = _survey(rng, ids, truth, [int(k) for k in surveyed], sigma_ga_m)
+    return Scenario(name="industrial", ids=tuple(ids), is_tag=is_tag, truth_m=truth,
+                    ranges=ranges, survey=sv, sigma_uwb_m=float(np.hypot(row_sigma_m,
+                                                                          link_sigma_m)),
+                    sigma_ga_m=sigma_ga_m, radio_range_m=radio_range_m, nlos_pairs=nl,
+                    excess_m=excess)

@@ -138,3 +138,79 @@ def run_hall(trials: int, nlos_fraction: float, sigma_given: bool, seed0: int = 
         res = solve_topology(sc.ranges, sc.survey, opts)
         out.add(evaluate(sc, res))
     return out
+
+
+@dataclass
+class SiteTrial:
+    """One solve of the realistic site: squared horizontal / 3-D error of the free anchors,
+    the same with the truly good links only, 3-sigma coverage, mirrored flag, outliers."""
+
+    sq_xy_m2: float
+    sq_xy_good_m2: float
+    sq_3d_m2: float
+    inside: int
+    n_free: int
+    mirrored: bool
+    found: int
+    n_nlos: int
+    false_rej: int
+
+
+def good_links_only(sc: scenarios.Scenario):
+    """The scenario's ranges without the rows of links that carry an NLOS excess."""
+    from app.core.ranging_data import RangeData
+
+    rd = sc.ranges
+    ids = rd.device_ids
+    bad = {frozenset(p) for p in sc.nlos_pairs}
+    keep = np.array([frozenset((ids[a], ids[b])) not in bad
+                     for a, b in zip(rd.from_index, rd.to_index)])
+    return RangeData.from_rows([ids[k] for k in rd.from_index[keep]],
+                               [ids[k] for k in rd.to_index[keep]], rd.range_m[keep],
+                               source="<good links>")
+
+
+def _free_xy(sc, res, free_ids):
+    sq_xy = sq = 0.0
+    inside = 0
+    for d in free_ids:
+        e = res.position(d) - sc.position(d)
+        sq_xy += float(e[:2] @ e[:2])
+        sq += float(e @ e)
+        inside += int(e @ np.linalg.solve(res.marginal(d), e) <= 9.0)
+    return sq_xy, sq, inside
+
+
+def site_trial(seed: int, opts: SolveOptions | None = None, **kw) -> SiteTrial:
+    """Solve the realistic site of ``seed`` with all links and with the good links only."""
+    sc = scenarios.industrial(seed, **kw)
+    opts = opts or SolveOptions(sigma_ga_m=sc.sigma_ga_m)
+    res = solve_topology(sc.ranges, sc.survey, opts)
+    good = solve_topology(good_links_only(sc), sc.survey, opts)
+    full = set(sc.survey.ids[k] for k in np.flatnonzero(sc.survey.full_rows))
+    free_ids = [d for d, r in zip(res.ids, res.roles) if r == "anchor" and d not in full]
+    sq_xy, sq, inside = _free_xy(sc, res, free_ids)
+    gfree = [d for d in free_ids if d in good.ids]
+    g_xy, _, _ = _free_xy(sc, good, gfree)
+    g_xy *= len(free_ids) / max(1, len(gfree))
+    truth = np.array([sc.position(d) for d in res.ids])
+    plane = geo.fit_plane(np.array([sc.position(d) for d in full]))
+    mirrored = bool(np.linalg.norm(res.positions_m - plane.reflect(truth))
+                    < np.linalg.norm(res.positions_m - truth))
+    rejected = {frozenset((o.from_id, o.to_id)) for o in res.outliers if o.coord is None}
+    nlos = {frozenset(p) for p in sc.nlos_pairs}
+    return SiteTrial(sq_xy_m2=sq_xy, sq_xy_good_m2=g_xy, sq_3d_m2=sq, inside=inside,
+                     n_free=len(free_ids), mirrored=mirrored, found=len(rejected & nlos),
+                     n_nlos=len(nlos), false_rej=len(rejected - nlos))
+
+
+def site_summary(trials: list[SiteTrial]) -> dict:
+    nf = sum(t.n_free for t in trials)
+    return dict(
+        rmse_xy_m=float(np.sqrt(sum(t.sq_xy_m2 for t in trials) / nf)),
+        rmse_xy_good_m=float(np.sqrt(sum(t.sq_xy_good_m2 for t in trials) / nf)),
+        rmse_3d_m=float(np.sqrt(sum(t.sq_3d_m2 for t in trials) / nf)),
+        coverage=sum(t.inside for t in trials) / nf,
+        mirrored=sum(t.mirrored for t in trials),
+        recall=sum(t.found for t in trials) / max(1, sum(t.n_nlos for t in trials)),
+        false_mean=float(np.mean([t.false_rej for t in trials])))
