@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from app.core import geometry as geo
-from app.core import nls, outliers
+from app.core import links, nls, outliers
 from app.core import topology_start as ts
 from app.core.initialise import relative_positions
 from app.core.ranging_data import RangeData, Survey
@@ -76,7 +76,8 @@ class TopologyResult:
     positions_m : (n, 3) [m]. marginals_m2 : (n, 3, 3) per-device covariance [m^2].
     anchor_ids, anchor_cov_m2 : joint covariance (3 na, 3 na) [m^2] of the anchors (x, y, z
         of each anchor in ``anchor_ids`` order), the Cov[a^ - a] of eq. 17 and 18.
-    outliers : rejected observations. sigma_uwb_m, sigma_estimated : range sigma used.
+    outliers : rejected observations. sigma_uwb_m, sigma_estimated : the sigma of one
+    range row, sqrt(row_sigma_m^2 + link_sigma_m^2) (row scatter and link-to-link part).
     range_offset_m : common range offset (0 unless estimated), range_offset_std_m.
     chi2, dof : final cost and redundancy. relative : True without a survey (frame fixed
     by three anchors). frame : how the frame is defined. per_device : residual statistics.
@@ -104,6 +105,8 @@ class TopologyResult:
     range_offset_m: float = 0.0
     range_offset_std_m: float = 0.0
     mirror_delta_chi2: float = float("nan")
+    link_sigma_m: float = float("nan")
+    row_sigma_m: float = float("nan")
     max_range_m: float = float("nan")
     unlocated: tuple[str, ...] = ()
     per_device: dict = field(default_factory=dict)
@@ -150,8 +153,11 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     warnings = list(_carry[0]) + list(prep.warnings)
     if _carry[1]:
         prep.unlocated = tuple(prep.unlocated) + tuple(_carry[1])
-    est = opts.sigma_uwb_m is None
-    sigma = ts.SIGMA_START_M if est else float(opts.sigma_uwb_m)
+    prep.links = links.build(prep.data, prep.pairs, opts.sigma_uwb_m)
+    # b (the link-to-link sigma) is estimated unless sigma_UWB is given and every link has a
+    # single row: then the given sigma is the whole link sigma
+    est = opts.sigma_uwb_m is None or prep.links.repeats
+    sigma = ts.SIGMA_START_M if est else 0.0
     _progress(progress, 0.1, "starting positions")
     x0 = relative_positions(prep.n, prep.pairs.i, prep.pairs.j, prep.pairs.median_m,
                             prep.is_tag)

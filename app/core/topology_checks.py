@@ -51,6 +51,7 @@ class Prepared:
     warnings: list
     unlocated: tuple
     max_range_m: float
+    links: object = None      # app.core.links.Links, set by the solve
 
 
 def _names(ids, idx, limit: int = 8) -> str:

@@ -69,6 +69,8 @@ def result_to_dict(res: TopologyResult) -> dict:
                             for o in survey],
         "sigma_uwb_m": res.sigma_uwb_m,
         "sigma_uwb_estimated": res.sigma_estimated,
+        "link_sigma_m": res.link_sigma_m,
+        "row_sigma_m": res.row_sigma_m,
         "warnings": list(res.warnings),
         "relative": res.relative,
         "frame": res.frame,
@@ -197,6 +199,8 @@ def result_from_dict(doc: dict, source: str = "<result>") -> TopologyResult:
         range_offset_m=_num(doc.get("range_offset_m", 0.0), source),
         range_offset_std_m=_num(doc.get("range_offset_std_m", 0.0), source),
         mirror_delta_chi2=_num(doc.get("mirror_delta_chi2"), source),
+        link_sigma_m=_num(doc.get("link_sigma_m"), source),
+        row_sigma_m=_num(doc.get("row_sigma_m"), source),
         max_range_m=_num(doc.get("max_range_m"), source),
         unlocated=tuple(doc.get("unlocated") or ()), per_device=per,
         options=dict(doc.get("options") or {}))

@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 from app.core import covariance as cov
-from app.core import nls
+from app.core import links, nls
 from app.core.ranging_data import RangeData
 from app.core.topology_checks import Prepared
 
-#: sigma_UWB assumed for the first robust pass when it is to be estimated [m].
+#: Link-to-link sigma b assumed for the first robust pass when it is to be estimated [m].
 SIGMA_START_M = 0.1
 #: The robust pass only has to land in the right basin; the refits converge fully.
 _ROBUST_FTOL = 1e-5
@@ -23,16 +23,21 @@ _ROBUST_XTOL_M = 1e-4
 BOUND_GAP_M = 0.3
 
 
-def make_model(prep: Prepared, sigma_uwb: float, free: np.ndarray, offset: bool) -> nls.Model:
-    mean, sig = prep.pairs.mean_sigma(prep.data, sigma_uwb)
+def make_model(prep: Prepared, b_m: float, free: np.ndarray, offset: bool) -> nls.Model:
+    """The least-squares model: one observation per link (``prep.links``) with sigma
+    sqrt(a_p + b^2), ``b_m`` the link-to-link sigma."""
+    lk = prep.links
     return nls.Model(
-        n=prep.n, pair_p=prep.pairs.i, pair_q=prep.pairs.j, pair_r_m=mean, pair_sigma_m=sig,
-        sv_dev=prep.sv_dev, sv_coord=prep.sv_coord, sv_value_m=prep.sv_value,
-        sv_sigma_m=prep.sv_sigma, free=free, eliminate=prep.eliminate, offset=offset)
+        n=prep.n, pair_p=prep.pairs.i, pair_q=prep.pairs.j, pair_r_m=lk.value_m.copy(),
+        pair_sigma_m=lk.sigma(b_m), sv_dev=prep.sv_dev, sv_coord=prep.sv_coord,
+        sv_value_m=prep.sv_value, sv_sigma_m=prep.sv_sigma, free=free,
+        eliminate=prep.eliminate, offset=offset)
 
 
-def set_sigma(model: nls.Model, prep: Prepared, sigma_uwb: float) -> None:
-    model.pair_r_m, model.pair_sigma_m = prep.pairs.mean_sigma(prep.data, sigma_uwb)
+def set_sigma(model: nls.Model, prep: Prepared, b_m: float) -> None:
+    """Set the link sigmas for link-to-link sigma ``b_m`` [m]."""
+    model.pair_r_m = prep.links.value_m.copy()
+    model.pair_sigma_m = prep.links.sigma(b_m)
 
 
 def relative_frame(x: np.ndarray, prep: Prepared) -> tuple[np.ndarray, np.ndarray, str]:
@@ -100,35 +105,33 @@ def plausible_side(x: np.ndarray, prep: Prepared) -> bool:
 
 
 def sigma_hook(prep: Prepared, state: dict):
-    """Re-estimate sigma_UWB from the active pairs that use it (eq. 15 residuals):
-    sigma^2 = sum k e^2 / sum (1 - h), k rows per pair (a pair mean has sigma / sqrt(k)).
+    """Re-estimate the link-to-link sigma b (app.core.links) from the active links.
 
-    While outliers are still being tested (``final`` False) the test uses at most 1.25 times
-    the robust scale 1.4826 median |sqrt(k) e / sqrt(1 - h)|: outliers still in the set
-    inflate the classical estimate and would hide one another. The final estimate (and the
-    covariance) is the classical one of the inliers."""
+    While outliers are still being tested (``final`` False) the test scale comes from the
+    line-of-sight side of the residuals (the short ones: NLOS only lengthens a range, so the
+    outliers still in the set do not inflate it), capped by the classical estimate. The final
+    estimate (and the covariance) is the classical one of the inliers."""
     def hook(lin: cov.Linearised, c: cov.Covariance, active: np.ndarray,
              final: bool = True) -> bool:
         model = state["model"]
         npair = model.n_pairs
-        use = active[:npair] & prep.pairs.all_default
+        use = active[:npair]
         if use.sum() < 2:
             return False
-        e = lin.s[:npair] * model.pair_sigma_m
+        e = (lin.s[:npair] * model.pair_sigma_m)[use]
         one_h = np.clip(1.0 - c.leverage[:npair][use], 1e-9, None)
-        red = float(np.sum(one_h))
-        if red <= 0.5:
+        base = prep.links.base_var_m2[use]
+        new = links.classical_b(e, base, one_h)
+        if not np.isfinite(new):
             return False
-        k = prep.pairs.count[use]
-        new = float(np.sqrt(np.sum(k * e[use] ** 2) / red))
         if not final:
-            scale = 1.4826 * float(np.median(np.abs(np.sqrt(k) * e[use] / np.sqrt(one_h))))
-            new = min(new, 1.25 * scale)
-        new = max(new, 1e-4)
+            los = links.los_side_b(e, base, one_h)
+            if np.isfinite(los):
+                new = min(new, los)
         old = state["sigma"]
         state["sigma"] = new
         set_sigma(model, prep, new)
-        return abs(new - old) > 1e-3 * old
+        return abs(new - old) > 1e-3 * max(old, 1e-3)
     return hook
 
 
@@ -144,9 +147,12 @@ def robust(model: nls.Model, prep: Prepared, start: np.ndarray, sigma: float, es
         return redescend(model, fit, zmax, should_stop), sigma
     lin = nls.linearise(model, fit.x, fit.offset_m)
     npair = model.n_pairs
-    e_row = lin.s[:npair] * model.pair_sigma_m * np.sqrt(prep.pairs.count)
-    # 1.15: residuals are smaller than the errors by sqrt(1 - h) on average
-    s_new = max(1.4826 * float(np.median(np.abs(e_row))) * 1.15, 1e-4)
+    e = lin.s[:npair] * model.pair_sigma_m
+    # residuals are smaller than the errors by sqrt(1 - h), about 1 / 1.15 on average
+    one_h = np.full(npair, 1.0 / 1.15 ** 2)
+    s_new = links.los_side_b(e, prep.links.base_var_m2, one_h)
+    if not np.isfinite(s_new):
+        s_new = max(links.MAD_TO_SIGMA * float(np.median(np.abs(e))) * 1.15, 1e-4)
     set_sigma(model, prep, s_new)
     fit = nls.solve(model, fit.x, fit.offset_m, loss="soft_l1", f_scale=2.0, z_max=zmax,
                     ftol=_ROBUST_FTOL, xtol_m=_ROBUST_XTOL_M, should_stop=should_stop)

@@ -170,22 +170,36 @@ def test_sigma_uwb_estimated_a_posteriori():
     assert np.mean(est) == pytest.approx(0.05, rel=0.12)
 
 
-def test_repeated_rows_weigh_like_their_mean():
+def _aggregated(rd: RangeData) -> RangeData:
+    """One row per link (the median of its rows), as a pre-aggregating recorder writes."""
+    f, t, r = _rows(rd)
+    links = {}
+    for a, b, v in zip(f, t, r):
+        links.setdefault(tuple(sorted((a, b))), []).append(v)
+    keys = list(links)
+    return RangeData.from_rows([k[0] for k in keys], [k[1] for k in keys],
+                               [np.median(links[k]) for k in keys])
+
+
+def test_a_link_is_one_observation_raw_and_aggregated_rows_agree():
+    # hall with 4 Gaussian rows per link, sigma given: the mean of 4 rows has sigma / 2
     sc = scenarios.hall(40, repeats=4)
     res = solve_topology(sc.ranges, sc.survey, SolveOptions(sigma_uwb_m=0.05))
-    f, t, r = _rows(sc.ranges)
-    pairs = {}
-    for a, b, v in zip(f, t, r):
-        pairs.setdefault((a, b), []).append(v)
-    keys = list(pairs)
-    mean = RangeData.from_rows([k[0] for k in keys], [k[1] for k in keys],
-                               [np.mean(pairs[k]) for k in keys],
-                               std_m=np.full(len(keys), 0.025))
-    res2 = solve_topology(mean, sc.survey, SolveOptions(sigma_uwb_m=0.05))
-    assert res.ids == res2.ids or set(res.ids) == set(res2.ids)
+    assert res.link_sigma_m < 0.02           # no link-to-link part in i.i.d. rows
+    res2 = solve_topology(_aggregated(sc.ranges), sc.survey, SolveOptions(sigma_uwb_m=0.025))
     for d in res.ids:
-        assert np.allclose(res.position(d), res2.position(d), atol=1e-5)
-        assert np.allclose(res.marginal(d), res2.marginal(d), rtol=1e-4, atol=1e-10)
+        assert np.linalg.norm(res.position(d) - res2.position(d)) < 0.03
+    # the realistic site: per-link errors, 2-140 rows per link, NLOS
+    for seed in (2, 4):
+        sc = scenarios.industrial(seed)
+        raw = solve_topology(sc.ranges, sc.survey)
+        agg = solve_topology(_aggregated(sc.ranges), sc.survey)
+        # the link-to-link sigma is found (truth 0.065 m per LOS link) and rows do not count
+        assert 0.04 < raw.link_sigma_m < 0.12
+        assert raw.row_sigma_m == pytest.approx(0.026, rel=0.15)
+        for d in raw.ids:
+            e = raw.position(d) - agg.position(d)
+            assert np.linalg.norm(e[:2]) < 0.03, d
 
 
 def test_common_range_offset_is_estimated():
