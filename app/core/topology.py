@@ -17,6 +17,7 @@ import numpy as np
 
 from app.core import geometry as geo
 from app.core import links, nls, outliers
+from app.core import topology_heights as heights
 from app.core import topology_start as ts
 from app.core.initialise import relative_positions
 from app.core.ranging_data import RangeData, Survey
@@ -197,6 +198,8 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     fit, sigma = fits[best]
     if should_stop is not None and should_stop():
         return _stopped(prep, warnings)
+    if survey is not None:
+        fit = _search_heights(model, prep, fit, opts, should_stop)
     guard = outliers.Guard(model, opts.min_ranges,
                            prep.survey_xyz if survey is not None else None)
     settings = outliers.TestSettings(reject=opts.reject_sigma, readmit=opts.readmit_sigma,
@@ -211,6 +214,7 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     done = _clean(model, prep, fit, sigma, est, state, guard, settings, opts, should_stop)
     if opts.tags_below:
         done = _unflip_anchors(model, prep, done, est, state, guard, settings, opts, should_stop)
+    done = _choose_sides(model, prep, done, est, state, guard, settings, opts, should_stop)
     if should_stop is not None and should_stop():
         return _stopped(prep, warnings)
     _progress(progress, 0.9, "covariance and checks")
@@ -226,7 +230,11 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
         warnings += more
     sigma = state["sigma"]
     warnings += sigma_warnings(prep, done, model, sigma, est)
+    amb = heights.ambiguous_anchors(model, done.fit.x, done.fit.offset_m, _z_free(prep),
+                                    prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2)
+    warnings += _ambiguity_notes(prep, done, amb)
     result = assemble(prep, model, done, sigma, est, warnings, frame, survey is None, opts, delta)
+    _widen_heights(result, prep, done, amb)
     _progress(progress, 1.0, "done")
     return result
 
@@ -245,6 +253,86 @@ def _clean(model, prep, fit, sigma, est, state, guard, settings, opts, should_st
     return outliers.clean(model, fit.x, fit.offset_m, guard, settings,
                           sigma_hook=ts.sigma_hook(prep, state) if est else None,
                           should_stop=should_stop, z_max=zmax)
+
+
+def _search_heights(model, prep, fit, opts, should_stop):
+    """Move free anchors whose robust height profile has a clearly lower valley elsewhere
+    (see topology_heights.height_search), re-descend, and keep the result when its robust
+    cost is lower."""
+    z = prep.survey_xyz[:, 2]
+    zk = np.r_[z[np.isfinite(z)], fit.x[prep.is_tag, 2]]
+    lo, hi = float(np.min(zk)) - 6.0, float(np.max(zk)) + 6.0
+    x, moved = heights.height_search(model, fit.x, fit.offset_m, _z_free(prep), lo, hi)
+    if not moved:
+        return fit
+    zmax = ts.z_max(x, prep) if opts.tags_below else None
+    again = nls.solve(model, x, fit.offset_m, loss="soft_l1", f_scale=2.0, z_max=zmax,
+                      ftol=1e-5, xtol_m=1e-4, should_stop=should_stop)
+    again = ts.redescend(model, again, zmax, should_stop)
+    c0 = nls.robust_cost(model, fit.x, fit.offset_m, 2.0)
+    c1 = nls.robust_cost(model, again.x, again.offset_m, 2.0)
+    log.debug("height search moved %s: robust cost %.1f -> %.1f",
+              [prep.ids[k] for k in moved], c0, c1)
+    return again if c1 < c0 else fit
+
+
+#: A free anchor whose mirror image across the tags' plane fits its inliers within this
+#: delta chi2 is reported as height-ambiguous.
+AMBIGUOUS_DELTA_CHI2 = 9.0
+
+
+def _z_free(prep: Prepared) -> np.ndarray:
+    """Anchors whose height is not surveyed."""
+    return ~prep.is_tag & ~np.isfinite(prep.survey_xyz[:, 2])
+
+
+def _choose_sides(model, prep, done, est, state, guard, settings, opts, should_stop):
+    """With the tag stops at one height, choose jointly on which side of the tags' plane
+    every free anchor goes (topology_heights.choose_sides), clean again from there, and
+    keep the solution with the lower NLOS-aware robust cost of all ranges."""
+    flips = heights.choose_sides(model, done.fit.x, done.fit.offset_m, _z_free(prep),
+                                 prep.is_tag)
+    if not flips:
+        return done
+    plane = heights.tag_plane(done.fit.x, prep.is_tag)
+    start = done.fit.x.copy()
+    start[flips] = plane.reflect(start[flips])
+    again = nls.solve(model, start, done.fit.offset_m, loss="cauchy", f_scale=2.0,
+                      nlos=True, should_stop=should_stop)
+    b_now = state["sigma"]
+    other = _clean(model, prep, again, b_now, est, state, guard, settings, opts, should_stop)
+    b_other = state["sigma"]
+    ts.set_sigma(model, prep, max(b_now, b_other))
+    c0 = heights.nlos_cost(model, done.fit.x, done.fit.offset_m)
+    c1 = heights.nlos_cost(model, other.fit.x, other.fit.offset_m)
+    log.debug("sides %s: robust cost %.1f -> %.1f", [prep.ids[k] for k in flips], c0, c1)
+    keep_other = c1 < c0
+    state["sigma"] = b_other if keep_other else b_now
+    ts.set_sigma(model, prep, state["sigma"])
+    return other if keep_other else done
+
+
+def _ambiguity_notes(prep: Prepared, done, amb) -> list[str]:
+    if not amb:
+        return []
+    names = ", ".join(f"{prep.ids[m.device]} (z {done.fit.x[m.device, 2]:.2f} or "
+                      f"{m.mirror_m[2]:.2f} m, delta chi2 {m.delta:.1f})" for m in amb)
+    return [f"the tag stops stand at one height, so the heights of {names} are "
+            "mirror-ambiguous across the tags' plane: the side the other ranges favour was "
+            "kept and the z uncertainty widened to cover both; survey the heights of these "
+            "anchors (a height-only survey row) or record tag stops at a second height"]
+
+
+def _widen_heights(result: TopologyResult, prep: Prepared, done, amb) -> None:
+    """Widen the z variance of height-ambiguous anchors so that 3 sigma covers the mirror."""
+    for m in amb:
+        dz = float(m.mirror_m[2] - done.fit.x[m.device, 2])
+        extra = (dz / 2.5) ** 2
+        k = result.ids.index(prep.ids[m.device])
+        result.marginals_m2[k, 2, 2] += extra
+        if prep.ids[m.device] in result.anchor_ids:
+            a = result.anchor_ids.index(prep.ids[m.device])
+            result.anchor_cov_m2[3 * a + 2, 3 * a + 2] += extra
 
 
 def _unflip_anchors(model, prep, done, est, state, guard, settings, opts, should_stop):

@@ -17,7 +17,7 @@ from app.core.topology_checks import Prepared
 #: Link-to-link sigma b assumed for the first robust pass when it is to be estimated [m].
 SIGMA_START_M = 0.1
 #: The robust pass only has to land in the right basin; the refits converge fully.
-_ROBUST_FTOL = 1e-5
+_ROBUST_FTOL = 1e-7
 _ROBUST_XTOL_M = 1e-4
 #: The tags-below bound stays in the least-squares refits only this far from every tag [m].
 BOUND_GAP_M = 0.3
@@ -135,36 +135,58 @@ def sigma_hook(prep: Prepared, state: dict):
     return hook
 
 
+#: Cauchy scales of the graduated redescending pass (in link sigmas), widest first.
+GNC_SCALES = (8.0, 4.0, 2.0)
+
+
+def _los_b(model: nls.Model, prep: Prepared, fit: nls.Fit) -> float:
+    """Link sigma b from the line-of-sight side of the residuals at a robust fit
+    (residuals are smaller than the errors by sqrt(1 - h), about 1 / 1.15 on average)."""
+    npair = model.n_pairs
+    lin = nls.linearise(model, fit.x, fit.offset_m)
+    e = lin.s[:npair] * model.pair_sigma_m
+    b = links.los_side_b(e, prep.links.base_var_m2, np.full(npair, 1.0 / 1.15 ** 2))
+    if not np.isfinite(b):
+        b = max(links.MAD_TO_SIGMA * float(np.median(np.abs(e))) * 1.15, 1e-4)
+    return b
+
+
 def robust(model: nls.Model, prep: Prepared, start: np.ndarray, sigma: float, est: bool,
             opts, should_stop) -> tuple[nls.Fit, float]:
-    """Robust (soft-L1) pass from ``start``; with sigma to be estimated, a robust sigma from
-    the residuals (MAD) and a second pass at that scale. Returns the fit and its sigma."""
+    """Robust pass from ``start``: soft-L1 to reach the basin, then the graduated one-sided
+    Cauchy pass of :func:`redescend`; with b to be estimated, b from the line-of-sight side
+    of the residuals before and after the graduated pass. Returns the fit and its b."""
     set_sigma(model, prep, sigma)
     zmax = z_max(start, prep) if opts.tags_below else None
     fit = nls.solve(model, start, 0.0, loss="soft_l1", f_scale=2.0, z_max=zmax,
                     ftol=_ROBUST_FTOL, xtol_m=_ROBUST_XTOL_M, should_stop=should_stop)
     if not est:
         return redescend(model, fit, zmax, should_stop), sigma
-    lin = nls.linearise(model, fit.x, fit.offset_m)
-    npair = model.n_pairs
-    e = lin.s[:npair] * model.pair_sigma_m
-    # residuals are smaller than the errors by sqrt(1 - h), about 1 / 1.15 on average
-    one_h = np.full(npair, 1.0 / 1.15 ** 2)
-    s_new = links.los_side_b(e, prep.links.base_var_m2, one_h)
-    if not np.isfinite(s_new):
-        s_new = max(links.MAD_TO_SIGMA * float(np.median(np.abs(e))) * 1.15, 1e-4)
-    set_sigma(model, prep, s_new)
-    fit = nls.solve(model, fit.x, fit.offset_m, loss="soft_l1", f_scale=2.0, z_max=zmax,
-                    ftol=_ROBUST_FTOL, xtol_m=_ROBUST_XTOL_M, should_stop=should_stop)
-    return redescend(model, fit, zmax, should_stop), s_new
+    # b stays at its start value through the graduated pass: estimated at the soft-L1
+    # estimate it would be inflated by the NLOS ranges that soft-L1 still follows
+    fit = redescend(model, fit, zmax, should_stop)
+    s_new = sigma
+    for _ in range(3):
+        b = _los_b(model, prep, fit)
+        if abs(b - s_new) < 0.05 * s_new:
+            break
+        s_new = b
+        set_sigma(model, prep, s_new)
+        fit = redescend(model, fit, zmax, should_stop, scales=GNC_SCALES[-1:])
+    return fit, s_new
 
 
-def redescend(model: nls.Model, fit: nls.Fit, zmax, should_stop) -> nls.Fit:
-    """Cauchy pass from the soft-L1 estimate: a redescending loss ignores gross NLOS
-    ranges that soft-L1 still lets pull a tag stop (two bad links out of eight)."""
-    return nls.solve(model, fit.x, fit.offset_m, loss="cauchy", f_scale=2.0, z_max=zmax,
-                     ftol=_ROBUST_FTOL, xtol_m=_ROBUST_XTOL_M, nlos=True,
-                     should_stop=should_stop)
+def redescend(model: nls.Model, fit: nls.Fit, zmax, should_stop,
+              scales: tuple = GNC_SCALES) -> nls.Fit:
+    """Graduated one-sided Cauchy passes (scales ``scales``, widest first) from a soft-L1
+    estimate: a redescending loss ignores gross NLOS ranges that soft-L1 still lets pull the
+    weak coordinates (heights), and starting it wide keeps it in the basin; only ranges
+    longer than the model get the robust loss (NLOS excess is never negative)."""
+    for f in scales:
+        fit = nls.solve(model, fit.x, fit.offset_m, loss="cauchy", f_scale=f, z_max=zmax,
+                        ftol=_ROBUST_FTOL, xtol_m=_ROBUST_XTOL_M, nlos=True,
+                        should_stop=should_stop)
+    return fit
 
 
 def without(data: RangeData, drop: set[str]) -> RangeData:

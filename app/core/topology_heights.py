@@ -1,0 +1,265 @@
+"""Height honesty: anchors whose height is mirror-ambiguous across the tag stops' plane.
+
+When every tag stop stands at (nearly) one height, an anchor's ranges to the tags fit its
+position and its mirror image across the tags' plane alike; only its ranges to other anchors
+(often NLOS) and the survey tell the two apart. Here each free anchor is refitted alone (the
+other devices held) on both sides of the plane:
+
+* :func:`side_choice` (during the solve): with a robust cost that forgives long ranges
+  (NLOS) but not short ones, the side the site's evidence favours;
+* :func:`ambiguous_anchors` (at the end): the least-squares delta chi2 of the mirror on the
+  final inliers; below ``threshold`` the anchor is named, its reported z uncertainty widened
+  to cover both heights, and a height survey asked for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.core import geometry as geo
+from app.core import nls
+
+#: Tag stops whose best-fit plane has an RMS below this are coplanar [m].
+COPLANAR_RMS_M = 0.10
+#: An anchor closer than this to the tags' plane has no distinct mirror image [m].
+MIN_MIRROR_GAP_M = 0.10
+#: Cauchy scale of the robust side test, in link sigmas.
+CAUCHY_SCALE = 2.0
+
+
+@dataclass(frozen=True)
+class Mirror:
+    """A free anchor's mirror test: device index, its mirrored position [m] and the cost of
+    the mirror minus the cost at the estimate (delta chi2; negative: the mirror fits better)."""
+
+    device: int
+    mirror_m: np.ndarray
+    delta: float
+
+
+def tag_plane(x: np.ndarray, is_tag: np.ndarray) -> geo.Plane | None:
+    """The tag stops' plane when they are (nearly) coplanar, else None."""
+    if is_tag.sum() < 3:
+        return None
+    plane = geo.fit_plane(x[is_tag])
+    return plane if plane.rms_m < COPLANAR_RMS_M and plane.spread_m[1] > 0.5 else None
+
+
+def _local_fit(x0: np.ndarray, partners: np.ndarray, r: np.ndarray, sig: np.ndarray,
+               robust: bool, iterations: int = 12) -> tuple[np.ndarray, float]:
+    """One device refitted alone to its ranges (partners held). Robust: long ranges (NLOS)
+    with a Cauchy loss, short ones quadratic. Returns the position and its cost."""
+    x = x0.copy()
+
+    def cost_w(x):
+        diff = x - partners
+        d = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+        e = (r - d) / sig
+        if robust:
+            c = CAUCHY_SCALE
+            long = e > 0
+            rho = np.where(long, c * c * np.log1p((e / c) ** 2), e * e)
+            w = np.where(long, 1.0 / (1.0 + (e / c) ** 2), 1.0)
+        else:
+            rho, w = e * e, np.ones_like(e)
+        return float(rho.sum()), e, w, diff / d[:, None] / sig[:, None]
+
+    cost, e, w, a = cost_w(x)
+    for _ in range(iterations):
+        n = (a * w[:, None]).T @ a + 1e-9 * np.eye(3)
+        step = np.linalg.solve(n, (a * w[:, None]).T @ e)
+        lam = 1.0
+        while lam > 1e-3:
+            c2, e2, w2, a2 = cost_w(x + lam * step)
+            if c2 <= cost:
+                break
+            lam *= 0.5
+        else:
+            break
+        x = x + lam * step
+        done = cost - c2 < 1e-6 * max(cost, 1.0)
+        cost, e, w, a = c2, e2, w2, a2
+        if done:
+            break
+    return x, cost
+
+
+def _tests(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
+           plane: geo.Plane, active: np.ndarray | None, robust: bool) -> list[Mirror]:
+    npair = model.n_pairs
+    act = np.ones(npair, dtype=bool) if active is None else active[:npair]
+    out = []
+    for k in np.flatnonzero(free):
+        if abs(float(plane.height(x[k][None])[0])) < MIN_MIRROR_GAP_M / 2:
+            continue
+        sel = np.flatnonzero(act & ((model.pair_p == k) | (model.pair_q == k)))
+        if sel.size < 4:
+            continue
+        other = np.where(model.pair_p[sel] == k, model.pair_q[sel], model.pair_p[sel])
+        r = model.pair_r_m[sel] - offset_m
+        sig = model.pair_sigma_m[sel]
+        here, c0 = _local_fit(x[k], x[other], r, sig, robust)
+        there, c1 = _local_fit(plane.reflect(x[k][None])[0], x[other], r, sig, robust)
+        if np.linalg.norm(there - here) < MIN_MIRROR_GAP_M:
+            continue
+        out.append(Mirror(device=int(k), mirror_m=there, delta=c1 - c0))
+    return out
+
+
+def side_choice(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
+                is_tag: np.ndarray, margin: float = 4.0) -> list[Mirror]:
+    """Free anchors whose mirror image across the (coplanar) tags' plane fits their ranges
+    clearly better (robust cost lower by more than ``margin``); [] without such a plane."""
+    plane = tag_plane(x, is_tag)
+    if plane is None:
+        return []
+    return [m for m in _tests(model, x, offset_m, free, plane, None, True) if m.delta < -margin]
+
+
+def ambiguous_anchors(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
+                      is_tag: np.ndarray, active: np.ndarray, threshold: float
+                      ) -> list[Mirror]:
+    """Free anchors whose mirror image fits the final inliers within ``threshold`` of delta
+    chi2 (least squares); [] when the tag stops are not coplanar."""
+    plane = tag_plane(x, is_tag)
+    if plane is None:
+        return []
+    return [m for m in _tests(model, x, offset_m, free, plane, active, False)
+            if m.delta < threshold]
+
+
+def height_search(model: nls.Model, x: np.ndarray, offset_m: float, zfree: np.ndarray,
+                  z_lo_m: float, z_hi_m: float, step_m: float = 0.05, margin: float = 4.0,
+                  sweeps: int = 2) -> tuple[np.ndarray, list[int]]:
+    """Global 1-D search of each free anchor's height (x, y and the other devices held) on
+    a grid from ``z_lo_m`` to ``z_hi_m``, with the robust cost of :func:`side_choice`.
+
+    A start whose anchors all sit in the survey's plane reaches an anchor mounted metres
+    lower only across a ridge (the mirror images across the tags' and the surveyed anchors'
+    planes); the 1-D profile of its ranges shows both valleys. An anchor moves when the grid
+    minimum beats its current height by more than ``margin``. Returns the new positions and
+    the anchors moved."""
+    x = x.copy()
+    zs = np.arange(z_lo_m, z_hi_m + step_m / 2, step_m)
+    moved: list[int] = []
+    c = CAUCHY_SCALE
+    for _ in range(sweeps):
+        changed = False
+        for k in np.flatnonzero(zfree):
+            sel = np.flatnonzero((model.pair_p == k) | (model.pair_q == k))
+            if sel.size < 4:
+                continue
+            other = np.where(model.pair_p[sel] == k, model.pair_q[sel], model.pair_p[sel])
+            r = model.pair_r_m[sel] - offset_m
+            sig = model.pair_sigma_m[sel]
+            grid = np.repeat(x[k][None], zs.size + 1, axis=0)
+            grid[:-1, 2] = zs                 # the last row: the current height
+            d = np.linalg.norm(grid[:, None, :] - x[other][None], axis=2)
+            e = (r[None] - d) / sig[None]
+            rho = np.where(e > 0, c * c * np.log1p((e / c) ** 2), e * e).sum(axis=1)
+            best = int(np.argmin(rho[:-1]))
+            if rho[best] < rho[-1] - margin and abs(zs[best] - x[k, 2]) > 2 * step_m:
+                x[k, 2] = zs[best]
+                moved.append(int(k))
+                changed = True
+        if not changed:
+            break
+    return x, sorted(set(moved))
+
+
+def _one_sided(s: np.ndarray) -> np.ndarray:
+    """NLOS-aware loss of whitened range residuals: Cauchy for long ranges, quadratic for
+    short ones."""
+    c = CAUCHY_SCALE
+    return np.where(s > 0, c * c * np.log1p((s / c) ** 2), s * s)
+
+
+def nlos_cost(model: nls.Model, x: np.ndarray, offset_m: float) -> float:
+    """The NLOS-aware robust cost of all ranges at ``x`` (see :func:`_one_sided`)."""
+    d = np.linalg.norm(x[model.pair_p] - x[model.pair_q], axis=1)
+    return float(_one_sided((model.pair_r_m - offset_m - d) / model.pair_sigma_m).sum())
+
+
+#: Up to this many height-ambiguous anchors every combination of sides is tried.
+MAX_EXHAUSTIVE = 14
+
+
+def choose_sides(model: nls.Model, x: np.ndarray, offset_m: float, zfree: np.ndarray,
+                 is_tag: np.ndarray) -> list[int]:
+    """Free anchors to reflect across the (coplanar) tag stops' plane so that all ranges fit
+    best together (NLOS-aware robust cost), choosing the sides of all anchors jointly: a
+    group of anchors mirrored together is consistent among itself, so single flips do not
+    reveal it. [] without a coplanar tag plane or when the current sides are best."""
+    plane = tag_plane(x, is_tag)
+    if plane is None:
+        return []
+    h = plane.height(x)
+    cand = np.flatnonzero(zfree & (np.abs(h) > MIN_MIRROR_GAP_M / 2))
+    if cand.size == 0:
+        return []
+    opt = np.full(model.n, -1)
+    opt[cand] = np.arange(cand.size)
+    alt = plane.reflect(x[cand])
+    p, q = model.pair_p, model.pair_q
+    r = model.pair_r_m - offset_m
+    sig = model.pair_sigma_m
+
+    def pos(dev, side):
+        out = x[dev].copy()
+        m = (opt[dev] >= 0) & (side == 1)
+        out[m] = alt[opt[dev][m]]
+        return out
+
+    def cost(a_side, b_side, sel):
+        d = np.linalg.norm(pos(p[sel], a_side) - pos(q[sel], b_side), axis=1)
+        return _one_sided((r[sel] - d) / sig[sel])
+
+    nc = cand.size
+    unary = np.zeros((nc, 2))
+    one = np.flatnonzero((opt[p] >= 0) ^ (opt[q] >= 0))
+    for side in (0, 1):
+        s = np.full(one.size, side)
+        c = cost(s, s, one)
+        owner = np.where(opt[p[one]] >= 0, opt[p[one]], opt[q[one]])
+        unary[:, side] = np.bincount(owner, weights=c, minlength=nc)
+    both = np.flatnonzero((opt[p] >= 0) & (opt[q] >= 0))
+    table = np.zeros((both.size, 2, 2))
+    for sa in (0, 1):
+        for sb in (0, 1):
+            table[:, sa, sb] = cost(np.full(both.size, sa), np.full(both.size, sb), both)
+    ia, ib = opt[p[both]], opt[q[both]]
+
+    def energy(bits):
+        e = unary[np.arange(nc), bits].sum(axis=-1) if bits.ndim == 1 else \
+            unary[np.arange(nc)[None], bits].sum(axis=1)
+        if both.size:
+            if bits.ndim == 1:
+                e = e + table[np.arange(both.size), bits[ia], bits[ib]].sum()
+            else:
+                e = e + table[np.arange(both.size)[None], bits[:, ia], bits[:, ib]].sum(axis=1)
+        return e
+
+    if nc <= MAX_EXHAUSTIVE:
+        allbits = (np.arange(2 ** nc)[:, None] >> np.arange(nc)[None]) & 1
+        e = energy(allbits)
+        best = allbits[int(np.argmin(e))]
+        e0 = float(e[0])
+        e1 = float(e.min())
+    else:
+        best = np.zeros(nc, dtype=np.int64)
+        e0 = e1 = float(energy(best))
+        for _ in range(10):
+            changed = False
+            for k in range(nc):
+                trial = best.copy()
+                trial[k] ^= 1
+                et = float(energy(trial))
+                if et < e1 - 1e-9:
+                    best, e1, changed = trial, et, True
+            if not changed:
+                break
+    if e1 > e0 - 1.0:
+        return []
+    return [int(cand[k]) for k in np.flatnonzero(best)]
