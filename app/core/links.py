@@ -115,15 +115,17 @@ def _solve_b(fun, lo: float = 0.0, hi: float = 100.0) -> float:
         return lo
     if fun(hi) > 0.0:
         return hi
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if fun(mid) > 0.0:
-            lo = mid
+    # bisection in the logarithm: b is wanted to 0.1 % whatever its size
+    a, z = np.log(max(lo, 1e-6)), np.log(hi)
+    if fun(float(np.exp(a))) <= 0.0:
+        return float(np.exp(a))
+    while z - a > 1e-3:
+        mid = 0.5 * (a + z)
+        if fun(float(np.exp(mid))) > 0.0:
+            a = mid
         else:
-            hi = mid
-        if hi - lo < 1e-6:
-            break
-    return 0.5 * (lo + hi)
+            z = mid
+    return float(np.exp(0.5 * (a + z)))
 
 
 def classical_b(e_m: np.ndarray, base_var: np.ndarray, one_h: np.ndarray) -> float:

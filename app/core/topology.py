@@ -198,8 +198,6 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     fit, sigma = fits[best]
     if should_stop is not None and should_stop():
         return _stopped(prep, warnings)
-    if survey is not None:
-        fit = _search_heights(model, prep, fit, opts, should_stop)
     guard = outliers.Guard(model, opts.min_ranges,
                            prep.survey_xyz if survey is not None else None)
     settings = outliers.TestSettings(reject=opts.reject_sigma, readmit=opts.readmit_sigma,
@@ -253,27 +251,6 @@ def _clean(model, prep, fit, sigma, est, state, guard, settings, opts, should_st
     return outliers.clean(model, fit.x, fit.offset_m, guard, settings,
                           sigma_hook=ts.sigma_hook(prep, state) if est else None,
                           should_stop=should_stop, z_max=zmax)
-
-
-def _search_heights(model, prep, fit, opts, should_stop):
-    """Move free anchors whose robust height profile has a clearly lower valley elsewhere
-    (see topology_heights.height_search), re-descend, and keep the result when its robust
-    cost is lower."""
-    z = prep.survey_xyz[:, 2]
-    zk = np.r_[z[np.isfinite(z)], fit.x[prep.is_tag, 2]]
-    lo, hi = float(np.min(zk)) - 6.0, float(np.max(zk)) + 6.0
-    x, moved = heights.height_search(model, fit.x, fit.offset_m, _z_free(prep), lo, hi)
-    if not moved:
-        return fit
-    zmax = ts.z_max(x, prep) if opts.tags_below else None
-    again = nls.solve(model, x, fit.offset_m, loss="soft_l1", f_scale=2.0, z_max=zmax,
-                      ftol=1e-5, xtol_m=1e-4, should_stop=should_stop)
-    again = ts.redescend(model, again, zmax, should_stop)
-    c0 = nls.robust_cost(model, fit.x, fit.offset_m, 2.0)
-    c1 = nls.robust_cost(model, again.x, again.offset_m, 2.0)
-    log.debug("height search moved %s: robust cost %.1f -> %.1f",
-              [prep.ids[k] for k in moved], c0, c1)
-    return again if c1 < c0 else fit
 
 
 #: A free anchor whose mirror image across the tags' plane fits its inliers within this

@@ -108,16 +108,6 @@ def _tests(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
     return out
 
 
-def side_choice(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
-                is_tag: np.ndarray, margin: float = 4.0) -> list[Mirror]:
-    """Free anchors whose mirror image across the (coplanar) tags' plane fits their ranges
-    clearly better (robust cost lower by more than ``margin``); [] without such a plane."""
-    plane = tag_plane(x, is_tag)
-    if plane is None:
-        return []
-    return [m for m in _tests(model, x, offset_m, free, plane, None, True) if m.delta < -margin]
-
-
 def ambiguous_anchors(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
                       is_tag: np.ndarray, active: np.ndarray, threshold: float
                       ) -> list[Mirror]:
@@ -128,45 +118,6 @@ def ambiguous_anchors(model: nls.Model, x: np.ndarray, offset_m: float, free: np
         return []
     return [m for m in _tests(model, x, offset_m, free, plane, active, False)
             if m.delta < threshold]
-
-
-def height_search(model: nls.Model, x: np.ndarray, offset_m: float, zfree: np.ndarray,
-                  z_lo_m: float, z_hi_m: float, step_m: float = 0.05, margin: float = 4.0,
-                  sweeps: int = 2) -> tuple[np.ndarray, list[int]]:
-    """Global 1-D search of each free anchor's height (x, y and the other devices held) on
-    a grid from ``z_lo_m`` to ``z_hi_m``, with the robust cost of :func:`side_choice`.
-
-    A start whose anchors all sit in the survey's plane reaches an anchor mounted metres
-    lower only across a ridge (the mirror images across the tags' and the surveyed anchors'
-    planes); the 1-D profile of its ranges shows both valleys. An anchor moves when the grid
-    minimum beats its current height by more than ``margin``. Returns the new positions and
-    the anchors moved."""
-    x = x.copy()
-    zs = np.arange(z_lo_m, z_hi_m + step_m / 2, step_m)
-    moved: list[int] = []
-    c = CAUCHY_SCALE
-    for _ in range(sweeps):
-        changed = False
-        for k in np.flatnonzero(zfree):
-            sel = np.flatnonzero((model.pair_p == k) | (model.pair_q == k))
-            if sel.size < 4:
-                continue
-            other = np.where(model.pair_p[sel] == k, model.pair_q[sel], model.pair_p[sel])
-            r = model.pair_r_m[sel] - offset_m
-            sig = model.pair_sigma_m[sel]
-            grid = np.repeat(x[k][None], zs.size + 1, axis=0)
-            grid[:-1, 2] = zs                 # the last row: the current height
-            d = np.linalg.norm(grid[:, None, :] - x[other][None], axis=2)
-            e = (r[None] - d) / sig[None]
-            rho = np.where(e > 0, c * c * np.log1p((e / c) ** 2), e * e).sum(axis=1)
-            best = int(np.argmin(rho[:-1]))
-            if rho[best] < rho[-1] - margin and abs(zs[best] - x[k, 2]) > 2 * step_m:
-                x[k, 2] = zs[best]
-                moved.append(int(k))
-                changed = True
-        if not changed:
-            break
-    return x, sorted(set(moved))
 
 
 def _one_sided(s: np.ndarray) -> np.ndarray:

@@ -126,8 +126,9 @@ def sigma_hook(prep: Prepared, state: dict):
             return False
         if not final:
             los = links.los_side_b(e, base, one_h)
-            if np.isfinite(los):
-                new = min(new, los)
+            if np.isfinite(los) and new > 2.0 * los:
+                # the classical scale is inflated by outliers still in the set
+                new = los
         old = state["sigma"]
         state["sigma"] = new
         set_sigma(model, prep, new)
@@ -182,10 +183,13 @@ def redescend(model: nls.Model, fit: nls.Fit, zmax, should_stop,
     estimate: a redescending loss ignores gross NLOS ranges that soft-L1 still lets pull the
     weak coordinates (heights), and starting it wide keeps it in the basin; only ranges
     longer than the model get the robust loss (NLOS excess is never negative)."""
-    for f in scales:
+    for k, f in enumerate(scales):
+        last = k == len(scales) - 1
+        # the wide stages only have to carry the estimate into the next basin
         fit = nls.solve(model, fit.x, fit.offset_m, loss="cauchy", f_scale=f, z_max=zmax,
-                        ftol=_ROBUST_FTOL, xtol_m=_ROBUST_XTOL_M, nlos=True,
-                        should_stop=should_stop)
+                        ftol=_ROBUST_FTOL if last else 1e-4,
+                        xtol_m=_ROBUST_XTOL_M if last else 1e-3,
+                        max_iter=100 if last else 25, nlos=True, should_stop=should_stop)
     return fit
 
 
