@@ -21,6 +21,7 @@ import numpy as np
 from app.core import covariance as cov
 from app.core import geometry as geo
 from app.core import nls
+from app.errors import CalibrationError
 
 log = logging.getLogger(__name__)
 
@@ -206,6 +207,7 @@ def clean(model: nls.Model, x: np.ndarray, b: float, guard: Guard, settings: Tes
     rounds = 0
     blocked = np.zeros(model.n_obs, dtype=bool)
     stuck = np.zeros(model.n_obs, dtype=bool)
+    never = np.zeros(model.n_obs, dtype=bool)
     # Devices of clear outliers that cannot be rejected: the excess of such a range bends its
     # devices in every refit, so their other ranges are never judged by it.
     protected = np.zeros(model.n, dtype=bool)
@@ -239,6 +241,7 @@ def clean(model: nls.Model, x: np.ndarray, b: float, guard: Guard, settings: Tes
             # nothing at all), so the worst goes alone and the rest are judged again.
             order = order[:1]
         # a robust estimate does not smear an outlier onto its neighbours: no locality
+        order = order[~never[order]]
         chosen = _select(order, act, guard, blocked, local=fit is not None,
                          protected=protected if fit is not None else None)
         if fit is None:
@@ -253,16 +256,31 @@ def clean(model: nls.Model, x: np.ndarray, b: float, guard: Guard, settings: Tes
         readmitted[back] += 1
         if fit is not None and not chosen and not back.size:
             break
-        # intermediate refits only feed the test: 0.1 mm is plenty
-        fit = nls.solve(model, x, b, active=act, z_max=z_max, xtol_m=1e-4, ftol=1e-8,
-                        should_stop=should_stop)
+        try:
+            # intermediate refits only feed the test: 0.1 mm is plenty
+            f_new = nls.solve(model, x, b, active=act, z_max=z_max, xtol_m=1e-4, ftol=1e-8,
+                              should_stop=should_stop)
+            l_new = nls.linearise(model, f_new.x, f_new.offset_m)
+            if (f_new.last_neq is not None and f_new.last_damping < 1e-6
+                    and loss_is_plain(f_new)):
+                # leverages from the last step's factorisation: moved < 0.1 mm since
+                c_new = cov.covariance(f_new.last_neq, f_new.last_damping)
+            else:
+                c_new = cov.covariance(cov.build(l_new, act.astype(float)))
+        except CalibrationError:
+            # the rejections left some coordinate undetermined (a device whose remaining
+            # ranges are degenerate): they go back and are never tried again
+            log.debug("rejecting %s leaves the geometry undetermined: kept", chosen)
+            act[chosen] = True
+            act[back] = False
+            readmitted[back] -= 1
+            never[chosen] = True
+            blocked[chosen] = True
+            if not chosen:
+                break
+            continue
+        fit, lin, c = f_new, l_new, c_new
         x, b = fit.x, fit.offset_m
-        lin = nls.linearise(model, x, b)
-        if fit.last_neq is not None and fit.last_damping < 1e-6 and loss_is_plain(fit):
-            # leverages from the last step's factorisation: the estimate moved < 0.1 mm since
-            c = cov.covariance(fit.last_neq, fit.last_damping)
-        else:
-            c = cov.covariance(cov.build(lin, act.astype(float)))
     if sigma_hook is not None:
         sigma_hook(lin, c, act, True)
     fit = nls.solve(model, x, b, active=act, z_max=z_max, should_stop=should_stop)

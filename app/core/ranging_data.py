@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import fnmatch
 import math
+import re
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -148,6 +149,34 @@ class RangeData:
         if self.is_tag.all():
             raise InputError(f"{self.source}: every device matches the tags pattern; "
                              "there are no anchors (see --tags)")
+
+
+def _natural_key(device_id: str) -> tuple:
+    """Sort key that puts A2 before A10."""
+    return tuple((0, int(t), "") if t.isdigit() else (1, 0, t)
+                 for t in re.split(r"(\d+)", device_id) if t)
+
+
+def canonical(data: RangeData) -> RangeData:
+    """The same ranges in a canonical order: devices sorted by id (naturally: A2 before A10),
+    rows sorted by link and range, every row from the anchor (or the lower id) to the tag.
+    The solve's result then does not depend on the order of the rows or on the direction in
+    which a link was recorded. Row locations (``lines``) follow their rows."""
+    ids = data.device_ids
+    order = sorted(range(len(ids)), key=lambda k: _natural_key(ids[k]))
+    rank = np.empty(len(ids), dtype=np.int64)
+    rank[order] = np.arange(len(ids))
+    f, t = rank[data.from_index], rank[data.to_index]
+    tag = data.is_tag[order]
+    # from the anchor to the tag; between like devices from the lower id
+    swap = np.where(tag[f] != tag[t], tag[f], f > t)
+    f, t = np.where(swap, t, f), np.where(swap, f, t)
+    lo, hi = np.minimum(f, t), np.maximum(f, t)
+    rows = np.lexsort((data.range_m, hi, lo))
+    return RangeData(device_ids=tuple(ids[k] for k in order), is_tag=tag.copy(),
+                     from_index=f[rows], to_index=t[rows], range_m=data.range_m[rows],
+                     std_m=data.std_m[rows], rssi_dbm=data.rssi_dbm[rows], source=data.source,
+                     lines=None if data.lines is None else data.lines[rows])
 
 
 def read_ranges(path: str, tags: str = DEFAULT_TAGS_GLOB) -> RangeData:

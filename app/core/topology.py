@@ -20,7 +20,7 @@ from app.core import links, nls, outliers
 from app.core import topology_heights as heights
 from app.core import topology_start as ts
 from app.core.initialise import relative_positions
-from app.core.ranging_data import RangeData, Survey
+from app.core.ranging_data import RangeData, Survey, canonical
 from app.core.topology_checks import (MIRROR_CHECK_RMS_M, Prepared, mirror_check, prepare,
                                       sigma_warnings)
 from app.core.topology_result import assemble
@@ -150,6 +150,8 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     """
     opts = options or SolveOptions()
     _progress(progress, 0.0, "checking the measurements")
+    if not _depth:
+        data = canonical(data)      # any row order and link direction: the same result
     prep = prepare(data, survey, opts.sigma_ga_m)
     warnings = list(_carry[0]) + list(prep.warnings)
     if _carry[1]:

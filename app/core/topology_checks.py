@@ -213,12 +213,14 @@ def sigma_warnings(prep: Prepared, done, model: nls.Model, sigma: float, estimat
             out.append(f"the ranges scatter {np.sqrt(f):.1f} times {how} than sigma_UWB = "
                        f"{sigma:.3f} m says (chi2 / dof = {f:.2f}); check the given sigma or "
                        "look for biased links")
-    within, wdof = prep.pairs.within_scatter(prep.data)
-    if estimated and wdof >= 10 and np.isfinite(within) and sigma > 2.5 * within:
-        k = float(np.median(prep.pairs.count))
-        out.append(f"repeated ranges of a pair scatter by {within:.3f} m, so a pair mean of "
-                   f"{k:.0f} rows should be good to {within / np.sqrt(k):.3f} m, but the pair "
-                   f"means miss the fit by {sigma / np.sqrt(k):.3f} m: the errors are per-link "
-                   "biases (multipath, antenna delays), not independent noise; sigma_UWB and "
-                   "the covariance are scaled to the pair-to-pair scatter")
+    lk = prep.links
+    k = float(np.median(prep.pairs.count))
+    if estimated and lk is not None and lk.repeats and k >= 2 and lk.row_sigma_m > 0 \
+            and sigma > 2.5 * lk.row_sigma_m / np.sqrt(k):
+        out.append(f"repeated ranges of a link scatter by {lk.row_sigma_m:.3f} m, so a link "
+                   f"of {k:.0f} rows should be good to {lk.row_sigma_m / np.sqrt(k):.3f} m, but "
+                   f"the links miss the fit by {sigma:.3f} m: the errors are per-link biases "
+                   "(multipath, antenna delays), not independent noise; each link counts as "
+                   "one observation with sigma sqrt(row scatter^2 / rows + "
+                   f"{sigma:.3f}^2), however many rows it has")
     return out
