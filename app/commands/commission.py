@@ -11,6 +11,8 @@ import threading
 import time
 from pathlib import Path
 
+from app.commands.solve import tag_height
+
 log = logging.getLogger(__name__)
 
 
@@ -88,6 +90,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(eq. 6); otherwise relative to the first anchor")
     p.add_argument("--sigma-uwb", type=_positive, metavar="M",
                    help="range sigma for the solve [m] (default: estimated from the data)")
+    p.add_argument("--tag-height", type=tag_height, metavar="M[:STD]",
+                   help="the tag rides on a tripod at height M in the survey frame, std STD "
+                   "(default 0.05 m): soft height rows for the tag stops in the solve")
     p.add_argument("--heatmap-step", type=_positive, metavar="M",
                    help="heatmap cell size [m] (default: about 200 cells across)")
     p.add_argument("--max-sigma3", type=_positive, metavar="M",
@@ -111,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
                              recalibrate=args.recalibrate, write_devices=args.write_devices,
                              reference_clock=args.reference_clock, sigma_uwb_m=args.sigma_uwb,
                              max_sigma3_m=args.max_sigma3, heatmap_step_m=args.heatmap_step,
-                             timeout_s=args.timeout)
+                             timeout_s=args.timeout, tag_height=args.tag_height)
     t0 = time.monotonic()
     stop = threading.Event()
 

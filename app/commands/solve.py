@@ -5,12 +5,11 @@ from __future__ import annotations
 import argparse
 import math
 
-import numpy as np
-
-from app.core.ranging_data import DEFAULT_TAGS_GLOB, read_ranges, read_survey
-from app.core.topology import SolveOptions, solve_topology
-from app.core.topology_io import write_result
 from app.errors import QualityError
+
+#: ids matching this are tag stops (app.core.ranging_data.DEFAULT_TAGS_GLOB; kept here so
+#: that building the command line does not import numpy and the solver)
+DEFAULT_TAGS_GLOB = "T*"
 
 
 def positive_m(text: str) -> float:
@@ -22,6 +21,26 @@ def positive_m(text: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"{text!r} must be a positive distance in metres")
     return v
+
+
+#: std of a tag height given without one [m] (a tripod measured with a tape).
+TAG_HEIGHT_STD_M = 0.05
+
+
+def tag_height(text: str) -> tuple[float, float]:
+    """argparse type of ``--tag-height M[:STD]``: the tag stops' height [m] in the survey
+    frame and its standard deviation [m] (default 0.05)."""
+    head, _, tail = text.partition(":")
+    try:
+        h = float(head)
+        std = float(tail) if tail else TAG_HEIGHT_STD_M
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected M or M:STD in metres, e.g. "
+                                         "1.5 or 1.5:0.02") from None
+    if not (math.isfinite(h) and math.isfinite(std) and std > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: the height must be a number and its std "
+                                         "a positive distance in metres")
+    return h, std
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,8 +59,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="surveyed coordinates; at least 4 devices with x, y and z, not on one "
                    "line (default: none, relative result)")
     p.add_argument("--sigma-uwb", type=positive_m, metavar="M",
-                   help="range standard deviation [m] of rows without std_m (default: "
-                   "estimated a posteriori from the residuals, covariance scaled with it)")
+                   help="standard deviation [m] of one range row about its link's value (the "
+                   "repeat scatter) for rows without std_m; the per-link part is estimated "
+                   "from the link-to-link scatter (when every link has one row, M is the "
+                   "whole link sigma). Default: both estimated from the data")
     p.add_argument("--sigma-ga", type=positive_m, default=0.01, metavar="M",
                    help="survey standard deviation [m] of rows without std_m (default 0.01)")
     p.add_argument("--tags", default=DEFAULT_TAGS_GLOB, metavar="GLOB",
@@ -50,6 +71,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--range-offset", action="store_true",
                    help="also estimate one range offset [m] common to all ranges (devices "
                    "without hardware-delay calibration); reported in the result")
+    p.add_argument("--tag-height", type=tag_height, metavar="M[:STD]",
+                   help="every tag stop stood at height M in the survey frame (a tripod), "
+                   f"std STD (default {TAG_HEIGHT_STD_M} m): soft height rows for the stops "
+                   "(needs --survey)")
     p.add_argument("--reject-sigma", type=positive_m, default=3.0, metavar="K",
                    help="reject a range whose normalised residual exceeds K (default 3.0)")
     p.add_argument("--max-sigma3", type=positive_m, metavar="M",
@@ -61,10 +86,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from app.core.ranging_data import read_ranges, read_survey
+    from app.core.topology import SolveOptions, solve_topology
+    from app.core.topology_io import write_result
+
     data = read_ranges(args.ranges, tags=args.tags)
     survey = read_survey(args.survey) if args.survey else None
+    th = args.tag_height
     opts = SolveOptions(sigma_uwb_m=args.sigma_uwb, sigma_ga_m=args.sigma_ga,
-                        range_offset=args.range_offset, reject_sigma=args.reject_sigma)
+                        range_offset=args.range_offset, reject_sigma=args.reject_sigma,
+                        tag_height_m=None if th is None else th[0],
+                        tag_height_std_m=TAG_HEIGHT_STD_M if th is None else th[1])
     res = solve_topology(data, survey, opts)
     write_result(args.output, res)
     _print_summary(res, args.output)
@@ -82,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _print_summary(res, path: str) -> None:
+    import numpy as np
+
     frame = "relative" if res.relative else "survey frame"
     sig = f"{res.sigma_uwb_m:.3f} m ({'estimated' if res.sigma_estimated else 'given'})"
     print(f"{len(res.ids)} devices located ({frame}), sigma_UWB {sig}, "

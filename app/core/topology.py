@@ -10,7 +10,7 @@ covariance (inverse Hessian, tags eliminated first) and the warnings a technicia
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -41,6 +41,9 @@ class SolveOptions:
     tags_below : keep tag stops below the anchors during the robust pass and prefer, among
         mirror images that fit alike, the one with tags below.
     mirror_delta_chi2 : warn when the mirrored solution is worse by less than this.
+    tag_height_m, tag_height_std_m : the height of every tag stop in the survey frame (a
+        tripod), a soft height row of that std for each stop without its own survey row;
+        the tags-below bound and preference are then not needed and are off.
     """
 
     sigma_uwb_m: float | None = None
@@ -51,6 +54,8 @@ class SolveOptions:
     min_ranges: int = 4
     tags_below: bool = True
     mirror_delta_chi2: float = 50.0
+    tag_height_m: float | None = None
+    tag_height_std_m: float = 0.05
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -152,6 +157,9 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     _progress(progress, 0.0, "checking the measurements")
     if not _depth:
         data = canonical(data)      # any row order and link direction: the same result
+    if opts.tag_height_m is not None:
+        survey = heights.with_tag_heights(data, survey, opts.tag_height_m, opts.tag_height_std_m)
+        opts = replace(opts, tags_below=False)
     prep = prepare(data, survey, opts.sigma_ga_m)
     warnings = list(_carry[0]) + list(prep.warnings)
     if _carry[1]:
@@ -230,11 +238,11 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
         warnings += more
     sigma = state["sigma"]
     warnings += sigma_warnings(prep, done, model, sigma, est)
-    amb = heights.ambiguous_anchors(model, done.fit.x, done.fit.offset_m, _z_free(prep),
+    amb = heights.ambiguous_anchors(model, done.fit.x, done.fit.offset_m, heights.z_free(prep),
                                     prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2)
-    warnings += _ambiguity_notes(prep, done, amb)
+    warnings += heights.ambiguity_notes(prep, done, amb)
     result = assemble(prep, model, done, sigma, est, warnings, frame, survey is None, opts, delta)
-    _widen_heights(result, prep, done, amb)
+    heights.widen(result, prep, done, amb)
     _progress(progress, 1.0, "done")
     return result
 
@@ -260,16 +268,11 @@ def _clean(model, prep, fit, sigma, est, state, guard, settings, opts, should_st
 AMBIGUOUS_DELTA_CHI2 = 9.0
 
 
-def _z_free(prep: Prepared) -> np.ndarray:
-    """Anchors whose height is not surveyed."""
-    return ~prep.is_tag & ~np.isfinite(prep.survey_xyz[:, 2])
-
-
 def _choose_sides(model, prep, done, est, state, guard, settings, opts, should_stop):
     """With the tag stops at one height, choose jointly on which side of the tags' plane
     every free anchor goes (topology_heights.choose_sides), clean again from there, and
     keep the solution with the lower NLOS-aware robust cost of all ranges."""
-    flips = heights.choose_sides(model, done.fit.x, done.fit.offset_m, _z_free(prep),
+    flips = heights.choose_sides(model, done.fit.x, done.fit.offset_m, heights.z_free(prep),
                                  prep.is_tag)
     if not flips:
         return done
@@ -289,29 +292,6 @@ def _choose_sides(model, prep, done, est, state, guard, settings, opts, should_s
     state["sigma"] = b_other if keep_other else b_now
     ts.set_sigma(model, prep, state["sigma"])
     return other if keep_other else done
-
-
-def _ambiguity_notes(prep: Prepared, done, amb) -> list[str]:
-    if not amb:
-        return []
-    names = ", ".join(f"{prep.ids[m.device]} (z {done.fit.x[m.device, 2]:.2f} or "
-                      f"{m.mirror_m[2]:.2f} m, delta chi2 {m.delta:.1f})" for m in amb)
-    return [f"the tag stops stand at one height, so the heights of {names} are "
-            "mirror-ambiguous across the tags' plane: the side the other ranges favour was "
-            "kept and the z uncertainty widened to cover both; survey the heights of these "
-            "anchors (a height-only survey row) or record tag stops at a second height"]
-
-
-def _widen_heights(result: TopologyResult, prep: Prepared, done, amb) -> None:
-    """Widen the z variance of height-ambiguous anchors so that 3 sigma covers the mirror."""
-    for m in amb:
-        dz = float(m.mirror_m[2] - done.fit.x[m.device, 2])
-        extra = (dz / 2.5) ** 2
-        k = result.ids.index(prep.ids[m.device])
-        result.marginals_m2[k, 2, 2] += extra
-        if prep.ids[m.device] in result.anchor_ids:
-            a = result.anchor_ids.index(prep.ids[m.device])
-            result.anchor_cov_m2[3 * a + 2, 3 * a + 2] += extra
 
 
 def _unflip_anchors(model, prep, done, est, state, guard, settings, opts, should_stop):

@@ -20,6 +20,8 @@ import numpy as np
 
 from app.core import geometry as geo
 from app.core import nls
+from app.core.ranging_data import RangeData, Survey
+from app.errors import InputError
 
 #: Tag stops whose best-fit plane has an RMS below this are coplanar [m].
 COPLANAR_RMS_M = 0.10
@@ -214,3 +216,52 @@ def choose_sides(model: nls.Model, x: np.ndarray, offset_m: float, zfree: np.nda
     if e1 > e0 - 1.0:
         return []
     return [int(cand[k]) for k in np.flatnonzero(best)]
+
+
+def z_free(prep) -> np.ndarray:
+    """Anchors whose height is not surveyed."""
+    return ~prep.is_tag & ~np.isfinite(prep.survey_xyz[:, 2])
+
+
+def ambiguity_notes(prep, done, amb) -> list[str]:
+    if not amb:
+        return []
+    names = ", ".join(f"{prep.ids[m.device]} (z {done.fit.x[m.device, 2]:.2f} or "
+                      f"{m.mirror_m[2]:.2f} m, delta chi2 {m.delta:.1f})" for m in amb)
+    return [f"the tag stops stand at one height, so the heights of {names} are "
+            "mirror-ambiguous across the tags' plane: the side the other ranges favour was "
+            "kept and the z uncertainty widened to cover both; survey the heights of these "
+            "anchors (a height-only survey row) or record tag stops at a second height"]
+
+
+def widen(result, prep, done, amb) -> None:
+    """Widen the z variance of height-ambiguous anchors so that 3 sigma covers the mirror."""
+    for m in amb:
+        dz = float(m.mirror_m[2] - done.fit.x[m.device, 2])
+        extra = (dz / 2.5) ** 2
+        k = result.ids.index(prep.ids[m.device])
+        result.marginals_m2[k, 2, 2] += extra
+        if prep.ids[m.device] in result.anchor_ids:
+            a = result.anchor_ids.index(prep.ids[m.device])
+            result.anchor_cov_m2[3 * a + 2, 3 * a + 2] += extra
+
+
+def with_tag_heights(data: RangeData, survey: Survey | None, height_m: float,
+                     std_m: float) -> Survey:
+    """The survey plus a height-only row (z = ``height_m`` +- ``std_m``) for every tag stop
+    of ``data`` that has no survey row of its own."""
+    if survey is None:
+        raise InputError("a tag height needs a survey: without one the frame (and so the "
+                         "floor) is not known")
+    if not (np.isfinite(height_m) and np.isfinite(std_m) and std_m > 0):
+        raise InputError(f"tag height {height_m} m +- {std_m} m: the height must be a number "
+                         "and its std positive")
+    have = set(survey.ids)
+    tags = [d for d, t in zip(data.device_ids, data.is_tag) if t and d not in have]
+    if not tags:
+        return survey
+    xyz = np.vstack([survey.xyz_m, np.tile([np.nan, np.nan, height_m], (len(tags), 1))])
+    std = np.r_[survey.std_m, np.full(len(tags), std_m)]
+    lines = None if survey.lines is None else np.r_[survey.lines, np.zeros(len(tags), int)]
+    return Survey.from_rows(list(survey.ids) + tags, xyz, std, source=survey.source,
+                            lines=lines)

@@ -51,6 +51,7 @@ class CommissionOptions:
     sigma_uwb_m: float | None = None
     max_sigma3_m: float | None = None
     heatmap_step_m: float | None = None
+    tag_height: tuple[float, float] | None = None     # (m, std m): the tag on a tripod
     #: Seconds (host) to wait for a pair's or a stop's data before giving up.
     timeout_s: float = 60.0
 
@@ -260,7 +261,7 @@ class _Run:
         sigma = opts.sigma_uwb_m if opts.sigma_uwb_m is not None else self.sigma_one
         res = solver.solve(self.ranges, self.check.survey, sigma_uwb_m=sigma,
                            progress=lambda f, t: say(0.8 + 0.1 * f, f"solve: {t}"),
-                           should_stop=self.stop)
+                           should_stop=self.stop, tag_height=opts.tag_height)
         if not res.success:
             raise QualityError(f"the solve did not succeed: {res.message}")
         m = solver.heatmap(res, step_m=opts.heatmap_step_m)
