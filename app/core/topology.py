@@ -276,9 +276,9 @@ def _choose_sides(model, prep, done, est, state, guard, settings, opts, should_s
                                  prep.is_tag)
     if not flips:
         return done
-    plane = heights.tag_plane(done.fit.x, prep.is_tag)
     start = done.fit.x.copy()
-    start[flips] = plane.reflect(start[flips])
+    for k, there in flips:
+        start[k] = there
     again = nls.solve(model, start, done.fit.offset_m, loss="cauchy", f_scale=2.0,
                       nlos=True, should_stop=should_stop)
     b_now = state["sigma"]
@@ -287,7 +287,7 @@ def _choose_sides(model, prep, done, est, state, guard, settings, opts, should_s
     ts.set_sigma(model, prep, max(b_now, b_other))
     c0 = heights.nlos_cost(model, done.fit.x, done.fit.offset_m)
     c1 = heights.nlos_cost(model, other.fit.x, other.fit.offset_m)
-    log.debug("sides %s: robust cost %.1f -> %.1f", [prep.ids[k] for k in flips], c0, c1)
+    log.debug("sides %s: robust cost %.1f -> %.1f", [prep.ids[k] for k, _ in flips], c0, c1)
     keep_other = c1 < c0
     state["sigma"] = b_other if keep_other else b_now
     ts.set_sigma(model, prep, state["sigma"])

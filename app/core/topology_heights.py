@@ -118,7 +118,9 @@ def ambiguous_anchors(model: nls.Model, x: np.ndarray, offset_m: float, free: np
     plane = tag_plane(x, is_tag)
     if plane is None:
         return []
-    return [m for m in _tests(model, x, offset_m, free, plane, active, False)
+    # all ranges with the NLOS-aware loss: the final inliers were chosen on this side, and
+    # the ranges rejected here may be the ones that favour the other
+    return [m for m in _tests(model, x, offset_m, free, plane, None, True)
             if m.delta < threshold]
 
 
@@ -140,24 +142,37 @@ MAX_EXHAUSTIVE = 14
 
 
 def choose_sides(model: nls.Model, x: np.ndarray, offset_m: float, zfree: np.ndarray,
-                 is_tag: np.ndarray) -> list[int]:
-    """Free anchors to reflect across the (coplanar) tag stops' plane so that all ranges fit
-    best together (NLOS-aware robust cost), choosing the sides of all anchors jointly: a
-    group of anchors mirrored together is consistent among itself, so single flips do not
-    reveal it. [] without a coplanar tag plane or when the current sides are best."""
+                 is_tag: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """Free anchors to move to the other side of the (coplanar) tag stops' plane so that all
+    ranges fit best together (NLOS-aware robust cost), choosing the sides of all anchors
+    jointly: a group of anchors mirrored together is consistent among itself, so single
+    flips do not reveal it. Returns (device, position on the other side) pairs; [] without a coplanar tag
+    plane or when the current sides are best."""
     plane = tag_plane(x, is_tag)
     if plane is None:
         return []
     h = plane.height(x)
     cand = np.flatnonzero(zfree & (np.abs(h) > MIN_MIRROR_GAP_M / 2))
+    p, q = model.pair_p, model.pair_q
+    r = model.pair_r_m - offset_m
+    sig = model.pair_sigma_m
+    # each candidate's other side: its mirror image refitted alone (robustly) to its ranges
+    keep, alts = [], []
+    for k in cand:
+        sel = np.flatnonzero((p == k) | (q == k))
+        if sel.size < 4:
+            continue
+        other = np.where(p[sel] == k, q[sel], p[sel])
+        there, _ = _local_fit(plane.reflect(x[k][None])[0], x[other], r[sel], sig[sel], True)
+        if np.linalg.norm(there - x[k]) >= MIN_MIRROR_GAP_M:
+            keep.append(k)
+            alts.append(there)
+    cand = np.array(keep, dtype=np.int64)
     if cand.size == 0:
         return []
     opt = np.full(model.n, -1)
     opt[cand] = np.arange(cand.size)
-    alt = plane.reflect(x[cand])
-    p, q = model.pair_p, model.pair_q
-    r = model.pair_r_m - offset_m
-    sig = model.pair_sigma_m
+    alt = np.array(alts)
 
     def pos(dev, side):
         out = x[dev].copy()
@@ -215,7 +230,7 @@ def choose_sides(model: nls.Model, x: np.ndarray, offset_m: float, zfree: np.nda
                 break
     if e1 > e0 - 1.0:
         return []
-    return [int(cand[k]) for k in np.flatnonzero(best)]
+    return [(int(cand[k]), alt[k]) for k in np.flatnonzero(best)]
 
 
 def z_free(prep) -> np.ndarray:
