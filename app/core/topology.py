@@ -22,7 +22,7 @@ from app.core import topology_start as ts
 from app.core.initialise import relative_positions
 from app.core.ranging_data import RangeData, Survey, canonical
 from app.core.topology_checks import (MIRROR_CHECK_RMS_M, Prepared, mirror_check, prepare,
-                                      sigma_warnings)
+                                      rejection_warning, sigma_warnings)
 from app.core.topology_result import assemble
 
 log = logging.getLogger(__name__)
@@ -238,6 +238,7 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
         warnings += more
     sigma = state["sigma"]
     warnings += sigma_warnings(prep, done, model, sigma, est)
+    warnings += rejection_warning(model, done, opts.sigma_uwb_m)
     amb = heights.ambiguous_anchors(model, done.fit.x, done.fit.offset_m, heights.z_free(prep),
                                     prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2)
     warnings += heights.ambiguity_notes(prep, done, amb)

@@ -224,3 +224,35 @@ def sigma_warnings(prep: Prepared, done, model: nls.Model, sigma: float, estimat
                    "one observation with sigma sqrt(row scatter^2 / rows + "
                    f"{sigma:.3f}^2), however many rows it has")
     return out
+
+
+#: Warn when more than this share of the links is rejected.
+MANY_REJECTED = 0.25
+
+
+def rejection_warning(model: nls.Model, done, sigma_given: float | None) -> list[str]:
+    """A warning with the likely cause when more than a quarter of the links is rejected."""
+    npair = model.n_pairs
+    rej = ~done.active[:npair]
+    share = float(rej.mean()) if npair else 0.0
+    if share <= MANY_REJECTED:
+        return []
+    e = (done.lin.s[:npair] * model.pair_sigma_m)[rej]
+    head = (f"{int(rej.sum())} of {npair} links ({100 * share:.0f} %) were rejected as "
+            "outliers: ")
+    s_in = done.lin.s[:npair][~rej]
+    scatter = float(np.sqrt(np.mean(s_in ** 2))) if s_in.size else float("nan")
+    if sigma_given is not None and scatter > 1.5:
+        cause = (f"even the links kept scatter {scatter:.1f} times more than the given "
+                 f"sigma_UWB ({sigma_given:.3f} m) says, so it is too small for this site: "
+                 "leave it out to estimate it")
+    elif np.mean(e > 0) >= 0.8:
+        cause = ("almost all are longer than the geometry allows, so the site is NLOS-heavy "
+                 "(walls, racks, machines or people between the devices); the result rests "
+                 "on the remaining links: add anchors with line of sight, or record the tag "
+                 "stops where more anchors see them")
+    else:
+        cause = ("they are both too long and too short: check the survey (a typo moves the "
+                 "whole site) and whether the devices' antenna delays are calibrated "
+                 "(--range-offset)")
+    return [head + cause]

@@ -88,6 +88,12 @@ def _local_fit(x0: np.ndarray, partners: np.ndarray, r: np.ndarray, sig: np.ndar
     return x, cost
 
 
+def _other_side(plane: geo.Plane, here: np.ndarray, there: np.ndarray) -> bool:
+    """Whether a refitted mirror image stayed on the other side of the plane, clearly apart."""
+    h0, h1 = plane.height(np.vstack([here, there]))
+    return bool(h0 * h1 < 0 and np.linalg.norm(there - here) >= MIN_MIRROR_GAP_M)
+
+
 def _tests(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
            plane: geo.Plane, active: np.ndarray | None, robust: bool) -> list[Mirror]:
     npair = model.n_pairs
@@ -104,7 +110,7 @@ def _tests(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
         sig = model.pair_sigma_m[sel]
         here, c0 = _local_fit(x[k], x[other], r, sig, robust)
         there, c1 = _local_fit(plane.reflect(x[k][None])[0], x[other], r, sig, robust)
-        if np.linalg.norm(there - here) < MIN_MIRROR_GAP_M:
+        if not _other_side(plane, here, there):
             continue
         out.append(Mirror(device=int(k), mirror_m=there, delta=c1 - c0))
     return out
@@ -164,7 +170,7 @@ def choose_sides(model: nls.Model, x: np.ndarray, offset_m: float, zfree: np.nda
             continue
         other = np.where(p[sel] == k, q[sel], p[sel])
         there, _ = _local_fit(plane.reflect(x[k][None])[0], x[other], r[sel], sig[sel], True)
-        if np.linalg.norm(there - x[k]) >= MIN_MIRROR_GAP_M:
+        if _other_side(plane, x[k], there):
             keep.append(k)
             alts.append(there)
     cand = np.array(keep, dtype=np.int64)
