@@ -240,7 +240,8 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     warnings += sigma_warnings(prep, done, model, sigma, est)
     warnings += rejection_warning(model, done, opts.sigma_uwb_m)
     amb = heights.ambiguous_anchors(model, done.fit.x, done.fit.offset_m, heights.z_free(prep),
-                                    prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2)
+                                    prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2,
+                                    heights.tag_normal_var(model, done, prep.is_tag))
     warnings += heights.ambiguity_notes(prep, done, amb)
     result = assemble(prep, model, done, sigma, est, warnings, frame, survey is None, opts, delta)
     heights.widen(result, prep, done, amb)
@@ -274,7 +275,7 @@ def _choose_sides(model, prep, done, est, state, guard, settings, opts, should_s
     every free anchor goes (topology_heights.choose_sides), clean again from there, and
     keep the solution with the lower NLOS-aware robust cost of all ranges."""
     flips = heights.choose_sides(model, done.fit.x, done.fit.offset_m, heights.z_free(prep),
-                                 prep.is_tag)
+                                 prep.is_tag, heights.tag_normal_var(model, done, prep.is_tag))
     if not flips:
         return done
     start = done.fit.x.copy()

@@ -41,12 +41,25 @@ class Mirror:
     delta: float
 
 
-def tag_plane(x: np.ndarray, is_tag: np.ndarray) -> geo.Plane | None:
-    """The tag stops' plane when they are (nearly) coplanar, else None."""
+def tag_plane(x: np.ndarray, is_tag: np.ndarray, tag_var_m2: np.ndarray | None = None
+              ) -> geo.Plane | None:
+    """The tag stops' plane when they are (nearly) coplanar: within COPLANAR_RMS_M, or, with
+    their variances along the plane's normal ``tag_var_m2`` (one per tag stop), within
+    their uncertainty (chi2 of the heights above the plane at its 99 % point, roughly);
+    else None."""
     if is_tag.sum() < 3:
         return None
     plane = geo.fit_plane(x[is_tag])
-    return plane if plane.rms_m < COPLANAR_RMS_M and plane.spread_m[1] > 0.5 else None
+    if plane.spread_m[1] <= 0.5:
+        return None
+    if plane.rms_m < COPLANAR_RMS_M:
+        return plane
+    if tag_var_m2 is None:
+        return None
+    h = plane.height(x[is_tag])
+    n = h.size
+    chi2 = float(np.sum(h ** 2 / np.maximum(tag_var_m2, 1e-6)))
+    return plane if chi2 <= (n - 3) + 3.0 * np.sqrt(2.0 * max(n - 3, 1)) else None
 
 
 def _local_fit(x0: np.ndarray, partners: np.ndarray, r: np.ndarray, sig: np.ndarray,
@@ -117,11 +130,11 @@ def _tests(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
 
 
 def ambiguous_anchors(model: nls.Model, x: np.ndarray, offset_m: float, free: np.ndarray,
-                      is_tag: np.ndarray, active: np.ndarray, threshold: float
-                      ) -> list[Mirror]:
+                      is_tag: np.ndarray, active: np.ndarray, threshold: float,
+                      tag_var_m2: np.ndarray | None = None) -> list[Mirror]:
     """Free anchors whose mirror image fits the final inliers within ``threshold`` of delta
     chi2 (least squares); [] when the tag stops are not coplanar."""
-    plane = tag_plane(x, is_tag)
+    plane = tag_plane(x, is_tag, tag_var_m2)
     if plane is None:
         return []
     # all ranges with the NLOS-aware loss: the final inliers were chosen on this side, and
@@ -148,13 +161,14 @@ MAX_EXHAUSTIVE = 14
 
 
 def choose_sides(model: nls.Model, x: np.ndarray, offset_m: float, zfree: np.ndarray,
-                 is_tag: np.ndarray) -> list[tuple[int, np.ndarray]]:
+                 is_tag: np.ndarray, tag_var_m2: np.ndarray | None = None
+                 ) -> list[tuple[int, np.ndarray]]:
     """Free anchors to move to the other side of the (coplanar) tag stops' plane so that all
     ranges fit best together (NLOS-aware robust cost), choosing the sides of all anchors
     jointly: a group of anchors mirrored together is consistent among itself, so single
     flips do not reveal it. Returns (device, position on the other side) pairs; [] without a coplanar tag
     plane or when the current sides are best."""
-    plane = tag_plane(x, is_tag)
+    plane = tag_plane(x, is_tag, tag_var_m2)
     if plane is None:
         return []
     h = plane.height(x)
@@ -286,3 +300,13 @@ def with_tag_heights(data: RangeData, survey: Survey | None, height_m: float,
     lines = None if survey.lines is None else np.r_[survey.lines, np.zeros(len(tags), int)]
     return Survey.from_rows(list(survey.ids) + tags, xyz, std, source=survey.source,
                             lines=lines)
+
+
+def tag_normal_var(model: nls.Model, done, is_tag: np.ndarray) -> np.ndarray:
+    """Variance [m^2] of every tag stop's position along the tags' best-fit normal, from the
+    cleaned fit's covariance (tags are the eliminated 3 x 3 blocks)."""
+    from app.core.topology_result import marginals
+
+    marg = marginals(model, done)[is_tag]
+    nrm = geo.fit_plane(done.fit.x[is_tag]).normal
+    return np.einsum("i,kij,j->k", nrm, marg, nrm)

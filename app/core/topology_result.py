@@ -8,6 +8,11 @@ from app.core import nls
 from app.core.topology_checks import Prepared
 
 
+def marginals(model: nls.Model, done) -> np.ndarray:
+    """Per-device 3 x 3 covariance (n, 3, 3) of a cleaned fit."""
+    return _marginals(model, done)[0]
+
+
 def _marginals(model: nls.Model, done) -> tuple[np.ndarray, np.ndarray]:
     """Per-device 3 x 3 covariance (n, 3, 3) and the dense K covariance padded with a zero
     row/column for held-fixed coordinates."""

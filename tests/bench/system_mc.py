@@ -214,3 +214,31 @@ def site_summary(trials: list[SiteTrial]) -> dict:
         mirrored=sum(t.mirrored for t in trials),
         recall=sum(t.found for t in trials) / max(1, sum(t.n_nlos for t in trials)),
         false_mean=float(np.mean([t.false_rej for t in trials])))
+
+
+def median_ls_reference(sc: scenarios.Scenario) -> np.ndarray:
+    """The plain reference of issue 9: one median per link, equal weights, ordinary least
+    squares with the survey, no outlier test, from the solver's own mirror-safe start.
+    Returns positions (n, 3) in the order of ``sc.ranges.device_ids``."""
+    from app.core import links
+    from app.core import topology_start as ts
+    from app.core.initialise import relative_positions
+    from app.core.topology_checks import prepare
+
+    prep = prepare(sc.ranges, sc.survey, sc.sigma_ga_m)
+    prep.links = links.build(prep.data, prep.pairs, None)
+    x0 = relative_positions(prep.n, prep.pairs.i, prep.pairs.j, prep.pairs.median_m,
+                            prep.is_tag)
+    full = prep.full_survey_dev
+    rot, t = geo.kabsch(x0[full], prep.survey_xyz[full])
+    start = x0 @ rot.T + t
+    if not ts.plausible_side(start, prep):
+        start = geo.fit_plane(prep.survey_xyz[full]).reflect(start)
+    model = ts.make_model(prep, 0.1, np.ones((prep.n, 3), dtype=bool), False)
+    model.pair_r_m = prep.pairs.median_m.copy()
+    model.pair_sigma_m = np.full(prep.pairs.size, 0.1)
+    x = nls.solve(model, start).x
+    out = np.full((sc.ranges.n_devices, 3), np.nan)
+    for k, d in enumerate(prep.ids):
+        out[sc.ranges.device_ids.index(d)] = x[k]
+    return out

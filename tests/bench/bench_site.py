@@ -1,0 +1,94 @@
+"""The realistic NLOS-heavy site of issue 9 (app.core.scenarios.industrial), Monte Carlo.
+
+Per seed (a new site each): 16 anchors (4 surveyed, nearly coplanar; a quarter below the tag
+stops), 14 tag stops all at 1.5 m, per-link errors N(0, 0.065 m), 25 % NLOS links
+(+0.3..3 m), 4 % hidden excess (+0.12..0.25 m), 2-140 rows per link (0.026 m scatter).
+Numbers over the free anchors of all seeds:
+* xy / 3-D RMSE [m]; "good links" = the same solver given only the links without excess;
+  ratio = RMSE / good-links RMSE (target <= 1.3).
+* coverage: share of free anchors inside their 3-sigma ellipsoid (d' C^-1 d <= 9; target
+  >= 90 %); mirrored: seeds whose estimate is closer to the mirror image of the truth.
+* reference: one median per link, ordinary least squares, no outlier test (issue 9's plain
+  reference), from the same start.
+Rows: default settings; ``--tag-height 1.5:0.02``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from app.core import scenarios
+from app.core.topology import SolveOptions
+from tests.bench import system_mc
+
+SEEDS = int(os.environ.get("UWBC_BENCH_SITE_SEEDS", "100"))
+failures: list[str] = []
+
+
+def check(name: str, ok: bool, text: str) -> None:
+    print(f"  {'ok  ' if ok else 'MISS'} {name}: {text}")
+    if not ok:
+        failures.append(name)
+
+
+def _reference_xy(seeds: range) -> float:
+    sq, n = 0.0, 0
+    for seed in seeds:
+        sc = scenarios.industrial(seed)
+        x = system_mc.median_ls_reference(sc)
+        full = set(sc.survey.ids)
+        for k, d in enumerate(sc.ranges.device_ids):
+            if not sc.ranges.is_tag[k] and d not in full and np.isfinite(x[k]).all():
+                e = x[k] - sc.position(d)
+                sq += float(e[:2] @ e[:2])
+                n += 1
+    return float(np.sqrt(sq / max(n, 1)))
+
+
+def main() -> int:
+    if os.environ.get("OPENBLAS_NUM_THREADS") != "1":
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+        print("(running with OPENBLAS_NUM_THREADS=1 in a child process)", flush=True)
+        return subprocess.run([sys.executable, "-m", "tests.bench.bench_site"], env=env,
+                              cwd=Path(__file__).resolve().parents[2]).returncode
+    failures.clear()
+    seeds = range(SEEDS)
+    t0 = time.perf_counter()
+    print(f"\nRealistic NLOS-heavy site, {SEEDS} seeds")
+    print(f"  {'settings':28s}{'xy RMSE':>9}{'good':>7}{'ratio':>7}{'3-D RMSE':>10}"
+          f"{'cover %':>9}{'recall':>8}{'false':>7}{'mirrored':>9}")
+    rows = {}
+    for name, opts in (("default", None),
+                       ("--tag-height 1.5:0.02", SolveOptions(tag_height_m=1.5,
+                                                                tag_height_std_m=0.02))):
+        s = system_mc.site_summary([system_mc.site_trial(k, opts) for k in seeds])
+        rows[name] = s
+        print(f"  {name:28s}{s['rmse_xy_m']:9.3f}{s['rmse_xy_good_m']:7.3f}"
+              f"{s['rmse_xy_m'] / s['rmse_xy_good_m']:7.2f}{s['rmse_3d_m']:10.3f}"
+              f"{100 * s['coverage']:9.1f}{s['recall']:8.3f}{s['false_mean']:7.2f}"
+              f"{s['mirrored']:9d}")
+    ref = _reference_xy(seeds)
+    print(f"  reference (median per link, plain least squares): xy RMSE {ref:.3f} m")
+    d = rows["default"]
+    check("default xy RMSE below the median-per-link reference", d["rmse_xy_m"] < ref,
+          f"{d['rmse_xy_m']:.3f} < {ref:.3f} m")
+    check("default xy RMSE within 1.3 x the good-links solve",
+          d["rmse_xy_m"] <= 1.3 * d["rmse_xy_good_m"],
+          f"{d['rmse_xy_m'] / d['rmse_xy_good_m']:.2f} x")
+    check("default 3-sigma coverage >= 90 %", d["coverage"] >= 0.90,
+          f"{100 * d['coverage']:.1f} %")
+    check("no mirrored solution", all(r["mirrored"] == 0 for r in rows.values()),
+          f"{sum(r['mirrored'] for r in rows.values())} mirrored")
+    print(f"\nrealistic site benchmark: {time.perf_counter() - t0:.0f} s, "
+          f"{len(failures)} target(s) missed{': ' + ', '.join(failures) if failures else ''}")
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
