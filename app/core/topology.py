@@ -229,8 +229,14 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     delta = float("nan")
     if survey is not None:
         more, delta, mirrored = mirror_check(model, done, prep, opts.mirror_delta_chi2)
-        if flat and mirrored is not None and delta < -opts.mirror_delta_chi2:
-            # the data clearly prefer the mirror image: start again from there
+        implausible = (flat and opts.tags_below and mirrored is not None
+                       and delta < opts.mirror_delta_chi2
+                       and not ts.plausible_side(done.fit.x, prep)
+                       and ts.plausible_side(mirrored.x, prep))
+        if flat and mirrored is not None and (delta < -opts.mirror_delta_chi2 or implausible):
+            # the data clearly prefer the mirror image, or fit both alike and only the
+            # mirror has the tag stops on the plausible side (a re-solve, e.g. of the
+            # anchors' sides, can carry the whole site across the survey's plane)
             again = ts.redescend(model, mirrored, None, should_stop)
             done = _clean(model, prep, again, state["sigma"], est, state, guard, settings,
                           opts, should_stop)
@@ -290,7 +296,8 @@ def _choose_sides(model, prep, done, est, state, guard, settings, opts, should_s
     c0 = heights.nlos_cost(model, done.fit.x, done.fit.offset_m)
     c1 = heights.nlos_cost(model, other.fit.x, other.fit.offset_m)
     log.debug("sides %s: robust cost %.1f -> %.1f", [prep.ids[k] for k, _ in flips], c0, c1)
-    keep_other = c1 < c0
+    keep_other = c1 < c0 and (not opts.tags_below or ts.plausible_side(other.fit.x, prep)
+                              or not ts.plausible_side(done.fit.x, prep))
     state["sigma"] = b_other if keep_other else b_now
     ts.set_sigma(model, prep, state["sigma"])
     return other if keep_other else done

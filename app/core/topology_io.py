@@ -31,6 +31,8 @@ def _clean(v):
     if isinstance(v, (list, tuple)):
         return [_clean(x) for x in v]
     if isinstance(v, np.ndarray):
+        if v.dtype.kind == "f" and np.isfinite(v).all():
+            return v.tolist()          # all finite: no element needs a look (big matrices)
         return _clean(v.tolist())
     if isinstance(v, (np.floating, float)):
         f = float(v)
@@ -94,13 +96,47 @@ def write_result(path: str | os.PathLike[str], res: TopologyResult) -> None:
     write_json(path, result_to_dict(res))
 
 
+#: Keys whose nested lists are written one row per line, not one number per line.
+COMPACT_KEYS = ("anchor_covariance",)
+
+
+def json_text(doc: dict) -> str:
+    """The JSON text of a document: indented, except the big matrices of COMPACT_KEYS (one
+    row per line: a 600 x 600 anchor covariance pretty-printed one number per line takes
+    seconds and 20 MB). The same JSON value either way."""
+    big = {k: doc[k] for k in COMPACT_KEYS if isinstance(doc.get(k), list) and doc[k]}
+    if not big:
+        return json.dumps(doc, indent=1, allow_nan=False) + "\n"
+    rest = {k: v for k, v in doc.items() if k not in big}
+    text = json.dumps(rest, indent=1, allow_nan=False)
+    parts = []
+    for k, rows in big.items():
+        parts.append(f" {json.dumps(k)}: [\n  {_rows_text(rows)}\n ]")
+    head = text[:-2] + ",\n" if rest else "{\n"
+    return head + ",\n".join(parts) + "\n}\n"
+
+
+def _rows_text(rows: list) -> str:
+    """Rows of a matrix, one per line; plain finite floats with 15 significant digits
+    (C formatting, three times faster than json's repr; 1e-15 relative)."""
+    try:
+        a = np.asarray(rows, dtype=float)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.ndim != 2 or not np.isfinite(a).all():
+        return ",\n  ".join(json.dumps(r, allow_nan=False, separators=(",", ":"))
+                            for r in rows)
+    fmt = "[" + ",".join(["%.15g"] * a.shape[1]) + "]"
+    return ",\n  ".join(fmt % tuple(r) for r in a.tolist())
+
+
 def write_json(path: str | os.PathLike[str], doc: dict) -> None:
     p = Path(path)
     if p.parent and not p.parent.exists():
         raise InputError(f"{p}: folder {p.parent} does not exist")
     tmp = p.with_name(f".{p.name}.tmp")
     try:
-        tmp.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+        tmp.write_text(json_text(doc), encoding="utf-8")
         os.replace(tmp, p)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
