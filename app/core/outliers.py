@@ -148,19 +148,21 @@ def _global_test_passes(lin: cov.Linearised, c: cov.Covariance, active: np.ndarr
                         alpha: float) -> bool:
     """Global model test (sigma known): the sum of squared whitened residuals of the active
     observations is within its chi2 quantile of size ``alpha`` (dof: their redundancy)."""
-    from scipy import stats
+    # scipy.special, not scipy.stats (which takes most of a second to import):
+    # chdtri(dof, alpha) is the chi2 quantile exceeded with probability alpha
+    from scipy.special import chdtri
 
     chi2 = float(np.sum(lin.s[active] ** 2))
     dof = float(np.sum(1.0 - c.leverage[active]))
-    return dof > 0.5 and chi2 <= float(stats.chi2.ppf(1.0 - alpha, dof))
+    return dof > 0.5 and chi2 <= float(chdtri(dof, alpha))
 
 
 def _bonferroni(active: np.ndarray, alpha: float) -> float:
     """Two-sided Bonferroni bound of size ``alpha`` over the active observations: only a
     residual that is extreme even for the largest of them exceeds it."""
-    from scipy import stats
+    from scipy.special import ndtri
 
-    return float(stats.norm.isf(alpha / (2.0 * max(1, int(active.sum())))))
+    return float(-ndtri(alpha / (2.0 * max(1, int(active.sum())))))
 
 
 def _select(order: np.ndarray, active: np.ndarray, guard: Guard, blocked: np.ndarray,

@@ -120,3 +120,13 @@ def test_many_rejections_warn_with_the_likely_cause():
     res = solve_topology(noisy, sc.survey, SolveOptions(sigma_uwb_m=0.02))
     w = [x for x in res.warnings if "were rejected as outliers" in x]
     assert w and "too small" in w[0]
+
+
+def test_outlier_test_quantiles_are_the_chi2_and_normal_ones():
+    from scipy import stats
+
+    from app.core import outliers
+
+    act = np.ones(200, dtype=bool)
+    assert outliers._bonferroni(act, 0.05) == pytest.approx(stats.norm.isf(0.05 / 400),
+                                                            rel=1e-12)
