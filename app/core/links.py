@@ -138,6 +138,18 @@ def classical_b(e_m: np.ndarray, base_var: np.ndarray, one_h: np.ndarray) -> flo
                MIN_SIGMA_M)
 
 
+def los_side_rms_b(e_m: np.ndarray, base_var: np.ndarray, one_h: np.ndarray) -> float:
+    """Link sigma b [m] from the line-of-sight side, classically: the short residuals
+    normalised by sqrt((a + b^2)(1 - h)) have a mean square of 1. NaN with fewer than 3."""
+    short = e_m < 0
+    if short.sum() < 3:
+        return float("nan")
+    u2 = e_m[short] ** 2 / one_h[short]
+    a = base_var[short]
+    return max(_solve_b(lambda b: float(np.mean(u2 / (a + b * b + 1e-12))) - 1.0),
+               MIN_SIGMA_M)
+
+
 def los_side_b(e_m: np.ndarray, base_var: np.ndarray, one_h: np.ndarray) -> float:
     """Link sigma b [m] from the line-of-sight side: the short residuals (e < 0, which NLOS
     never produces) normalised by sqrt((a + b^2)(1 - h)) have a MAD-scale of 1. NaN with

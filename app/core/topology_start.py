@@ -125,10 +125,11 @@ def sigma_hook(prep: Prepared, state: dict):
         if not np.isfinite(new):
             return False
         if not final:
-            los = links.los_side_b(e, base, one_h)
-            if np.isfinite(los) and new > 2.0 * los:
-                # the classical scale is inflated by outliers still in the set
-                new = los
+            los = links.los_side_rms_b(e, base, one_h)
+            if np.isfinite(los):
+                # clearly inflated by the outliers still in the set: the LOS side; else at
+                # most 1.25 times it (marginal residuals are often the smear of an outlier)
+                new = 1.1 * los if new > 2.0 * los else min(new, 1.25 * los)
         old = state["sigma"]
         state["sigma"] = new
         set_sigma(model, prep, new)
