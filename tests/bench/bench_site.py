@@ -51,6 +51,60 @@ def _reference_xy(seeds: range) -> float:
     return float(np.sqrt(sq / max(n, 1)))
 
 
+def _timed_run(cmd: list[str], env: dict, repeat: int = 3) -> float:
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL,
+                       cwd=Path(__file__).resolve().parents[2])
+        best = min(best, time.perf_counter() - t0)
+    return float(best)
+
+
+def speed() -> None:
+    """``uwbc solve`` on the warehouse end to end, and the parts that changed measured
+    against their former form in the same run (imports of every command; the indented
+    result JSON)."""
+    import json
+    import tempfile
+
+    from app.core import topology_io
+    from app.core.topology import solve_topology
+
+    wh = scenarios.warehouse(0, 400)
+    rd = wh.ranges
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    py = sys.executable
+    with tempfile.TemporaryDirectory() as tmp:
+        rp, sp, out = Path(tmp) / "r.csv", Path(tmp) / "s.csv", Path(tmp) / "res.json"
+        rp.write_text("from,to,range_m\n" + "".join(
+            f"{rd.device_ids[a]},{rd.device_ids[b]},{r:.4f}\n"
+            for a, b, r in zip(rd.from_index, rd.to_index, rd.range_m)))
+        sp.write_text("id,x,y,z\n" + "".join(
+            f"{d},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f}\n" for d, p in zip(wh.survey.ids,
+                                                                    wh.survey.xyz_m)))
+        t_cli = _timed_run([py, "-m", "app", "solve", str(rp), "--survey", str(sp),
+                            "--sigma-uwb", "0.05", "-o", str(out)], env)
+        t_all = _timed_run([py, "-c", "import app.cli; app.cli.build_parser()"], env)
+        t_one = _timed_run([py, "-c", "import app.cli; app.cli.build_parser('solve')"], env)
+    res = solve_topology(wh.ranges, wh.survey, SolveOptions(sigma_uwb_m=0.05))
+    doc = topology_io.result_to_dict(res)
+    t0 = time.perf_counter()
+    json.dumps(doc, indent=1, allow_nan=False)
+    t_ind = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    topology_io.json_text(doc)
+    t_cmp = time.perf_counter() - t0
+    print("\nSpeed (best of 3; ratio = former / ours, same run)")
+    print(f"  uwbc solve, warehouse 200 anchors x 400 stops ({rd.n_rows} ranges), end to end: "
+          f"{t_cli:.2f} s")
+    print(f"  building the command line: every command {t_all:.2f} s, only solve "
+          f"{t_one:.2f} s (x{t_all / t_one:.1f})")
+    print(f"  result JSON text: indented {t_ind:.2f} s, matrices one row per line "
+          f"{t_cmp:.2f} s (x{t_ind / t_cmp:.1f})")
+    check("warehouse uwbc solve end to end <= 1.0 s", t_cli <= 1.0, f"{t_cli:.2f} s")
+
+
 def main() -> int:
     if os.environ.get("OPENBLAS_NUM_THREADS") != "1":
         env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
@@ -85,6 +139,7 @@ def main() -> int:
           f"{100 * d['coverage']:.1f} %")
     check("no mirrored solution", all(r["mirrored"] == 0 for r in rows.values()),
           f"{sum(r['mirrored'] for r in rows.values())} mirrored")
+    speed()
     print(f"\nrealistic site benchmark: {time.perf_counter() - t0:.0f} s, "
           f"{len(failures)} target(s) missed{': ' + ', '.join(failures) if failures else ''}")
     return 1 if failures else 0
