@@ -56,10 +56,21 @@ def tag_plane(x: np.ndarray, is_tag: np.ndarray, tag_var_m2: np.ndarray | None =
         return plane
     if tag_var_m2 is None:
         return None
-    h = plane.height(x[is_tag])
-    n = h.size
-    chi2 = float(np.sum(h ** 2 / np.maximum(tag_var_m2, 1e-6)))
-    return plane if chi2 <= (n - 3) + 3.0 * np.sqrt(2.0 * max(n - 3, 1)) else None
+    # a few stops may have absorbed NLOS ranges with their weak height: up to a fifth of
+    # them are left out of the plane when that makes the others coplanar
+    pts = x[is_tag]
+    var = np.maximum(np.asarray(tag_var_m2, dtype=float), 1e-6)
+    use = np.ones(pts.shape[0], dtype=bool)
+    for _ in range(max(0, pts.shape[0] // 5) + 1):
+        plane = geo.fit_plane(pts[use])
+        z = plane.height(pts) ** 2 / var
+        n = int(use.sum())
+        if float(np.sum(z[use])) <= (n - 3) + 3.0 * np.sqrt(2.0 * max(n - 3, 1)):
+            return plane
+        if n - 1 < max(3, int(np.ceil(0.8 * pts.shape[0]))):
+            break
+        use[np.flatnonzero(use)[int(np.argmax(z[use]))]] = False
+    return None
 
 
 def _local_fit(x0: np.ndarray, partners: np.ndarray, r: np.ndarray, sig: np.ndarray,
