@@ -10,18 +10,19 @@ covariance (inverse Hessian, tags eliminated first) and the warnings a technicia
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 
 from app.core import geometry as geo
-from app.core import nls, outliers
+from app.core import links, nls, outliers
+from app.core import topology_heights as heights
 from app.core import topology_start as ts
 from app.core.initialise import relative_positions
-from app.core.ranging_data import RangeData, Survey
+from app.core.ranging_data import RangeData, Survey, canonical
 from app.core.topology_checks import (MIRROR_CHECK_RMS_M, Prepared, mirror_check, prepare,
-                                      sigma_warnings)
+                                      rejection_warning, sigma_warnings)
 from app.core.topology_result import assemble
 
 log = logging.getLogger(__name__)
@@ -40,6 +41,9 @@ class SolveOptions:
     tags_below : keep tag stops below the anchors during the robust pass and prefer, among
         mirror images that fit alike, the one with tags below.
     mirror_delta_chi2 : warn when the mirrored solution is worse by less than this.
+    tag_height_m, tag_height_std_m : the height of every tag stop in the survey frame (a
+        tripod), a soft height row of that std for each stop without its own survey row;
+        the tags-below bound and preference are then not needed and are off.
     """
 
     sigma_uwb_m: float | None = None
@@ -50,6 +54,8 @@ class SolveOptions:
     min_ranges: int = 4
     tags_below: bool = True
     mirror_delta_chi2: float = 50.0
+    tag_height_m: float | None = None
+    tag_height_std_m: float = 0.05
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -76,7 +82,8 @@ class TopologyResult:
     positions_m : (n, 3) [m]. marginals_m2 : (n, 3, 3) per-device covariance [m^2].
     anchor_ids, anchor_cov_m2 : joint covariance (3 na, 3 na) [m^2] of the anchors (x, y, z
         of each anchor in ``anchor_ids`` order), the Cov[a^ - a] of eq. 17 and 18.
-    outliers : rejected observations. sigma_uwb_m, sigma_estimated : range sigma used.
+    outliers : rejected observations. sigma_uwb_m, sigma_estimated : the sigma of one
+    range row, sqrt(row_sigma_m^2 + link_sigma_m^2) (row scatter and link-to-link part).
     range_offset_m : common range offset (0 unless estimated), range_offset_std_m.
     chi2, dof : final cost and redundancy. relative : True without a survey (frame fixed
     by three anchors). frame : how the frame is defined. per_device : residual statistics.
@@ -104,6 +111,8 @@ class TopologyResult:
     range_offset_m: float = 0.0
     range_offset_std_m: float = 0.0
     mirror_delta_chi2: float = float("nan")
+    link_sigma_m: float = float("nan")
+    row_sigma_m: float = float("nan")
     max_range_m: float = float("nan")
     unlocated: tuple[str, ...] = ()
     per_device: dict = field(default_factory=dict)
@@ -146,12 +155,20 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     """
     opts = options or SolveOptions()
     _progress(progress, 0.0, "checking the measurements")
+    if not _depth:
+        data = canonical(data)      # any row order and link direction: the same result
+    if opts.tag_height_m is not None:
+        survey = heights.with_tag_heights(data, survey, opts.tag_height_m, opts.tag_height_std_m)
+        opts = replace(opts, tags_below=False)
     prep = prepare(data, survey, opts.sigma_ga_m)
     warnings = list(_carry[0]) + list(prep.warnings)
     if _carry[1]:
         prep.unlocated = tuple(prep.unlocated) + tuple(_carry[1])
-    est = opts.sigma_uwb_m is None
-    sigma = ts.SIGMA_START_M if est else float(opts.sigma_uwb_m)
+    prep.links = links.build(prep.data, prep.pairs, opts.sigma_uwb_m)
+    # b (the link-to-link sigma) is estimated unless sigma_UWB is given and every link has a
+    # single row: then the given sigma is the whole link sigma
+    est = opts.sigma_uwb_m is None or prep.links.repeats
+    sigma = ts.SIGMA_START_M if est else 0.0
     _progress(progress, 0.1, "starting positions")
     x0 = relative_positions(prep.n, prep.pairs.i, prep.pairs.j, prep.pairs.median_m,
                             prep.is_tag)
@@ -205,14 +222,21 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     done = _clean(model, prep, fit, sigma, est, state, guard, settings, opts, should_stop)
     if opts.tags_below:
         done = _unflip_anchors(model, prep, done, est, state, guard, settings, opts, should_stop)
+    done = _choose_sides(model, prep, done, est, state, guard, settings, opts, should_stop)
     if should_stop is not None and should_stop():
         return _stopped(prep, warnings)
     _progress(progress, 0.9, "covariance and checks")
     delta = float("nan")
     if survey is not None:
         more, delta, mirrored = mirror_check(model, done, prep, opts.mirror_delta_chi2)
-        if flat and mirrored is not None and delta < -opts.mirror_delta_chi2:
-            # the data clearly prefer the mirror image: start again from there
+        implausible = (flat and opts.tags_below and mirrored is not None
+                       and delta < opts.mirror_delta_chi2
+                       and not ts.plausible_side(done.fit.x, prep)
+                       and ts.plausible_side(mirrored.x, prep))
+        if flat and mirrored is not None and (delta < -opts.mirror_delta_chi2 or implausible):
+            # the data clearly prefer the mirror image, or fit both alike and only the
+            # mirror has the tag stops on the plausible side (a re-solve, e.g. of the
+            # anchors' sides, can carry the whole site across the survey's plane)
             again = ts.redescend(model, mirrored, None, should_stop)
             done = _clean(model, prep, again, state["sigma"], est, state, guard, settings,
                           opts, should_stop)
@@ -220,7 +244,13 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
         warnings += more
     sigma = state["sigma"]
     warnings += sigma_warnings(prep, done, model, sigma, est)
+    warnings += rejection_warning(model, done, opts.sigma_uwb_m)
+    amb = heights.ambiguous_anchors(model, done.fit.x, done.fit.offset_m, heights.z_free(prep),
+                                    prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2,
+                                    heights.tag_normal_var(model, done, prep.is_tag))
+    warnings += heights.ambiguity_notes(prep, done, amb)
     result = assemble(prep, model, done, sigma, est, warnings, frame, survey is None, opts, delta)
+    heights.widen(result, prep, done, amb)
     _progress(progress, 1.0, "done")
     return result
 
@@ -239,6 +269,38 @@ def _clean(model, prep, fit, sigma, est, state, guard, settings, opts, should_st
     return outliers.clean(model, fit.x, fit.offset_m, guard, settings,
                           sigma_hook=ts.sigma_hook(prep, state) if est else None,
                           should_stop=should_stop, z_max=zmax)
+
+
+#: A free anchor whose mirror image across the tags' plane fits its inliers within this
+#: delta chi2 is reported as height-ambiguous.
+AMBIGUOUS_DELTA_CHI2 = 9.0
+
+
+def _choose_sides(model, prep, done, est, state, guard, settings, opts, should_stop):
+    """With the tag stops at one height, choose jointly on which side of the tags' plane
+    every free anchor goes (topology_heights.choose_sides), clean again from there, and
+    keep the solution with the lower NLOS-aware robust cost of all ranges."""
+    flips = heights.choose_sides(model, done.fit.x, done.fit.offset_m, heights.z_free(prep),
+                                 prep.is_tag, heights.tag_normal_var(model, done, prep.is_tag))
+    if not flips:
+        return done
+    start = done.fit.x.copy()
+    for k, there in flips:
+        start[k] = there
+    again = nls.solve(model, start, done.fit.offset_m, loss="cauchy", f_scale=2.0,
+                      nlos=True, should_stop=should_stop)
+    b_now = state["sigma"]
+    other = _clean(model, prep, again, b_now, est, state, guard, settings, opts, should_stop)
+    b_other = state["sigma"]
+    ts.set_sigma(model, prep, max(b_now, b_other))
+    c0 = heights.nlos_cost(model, done.fit.x, done.fit.offset_m)
+    c1 = heights.nlos_cost(model, other.fit.x, other.fit.offset_m)
+    log.debug("sides %s: robust cost %.1f -> %.1f", [prep.ids[k] for k, _ in flips], c0, c1)
+    keep_other = c1 < c0 and (not opts.tags_below or ts.plausible_side(other.fit.x, prep)
+                              or not ts.plausible_side(done.fit.x, prep))
+    state["sigma"] = b_other if keep_other else b_now
+    ts.set_sigma(model, prep, state["sigma"])
+    return other if keep_other else done
 
 
 def _unflip_anchors(model, prep, done, est, state, guard, settings, opts, should_stop):

@@ -8,6 +8,11 @@ from app.core import nls
 from app.core.topology_checks import Prepared
 
 
+def marginals(model: nls.Model, done) -> np.ndarray:
+    """Per-device 3 x 3 covariance (n, 3, 3) of a cleaned fit."""
+    return _marginals(model, done)[0]
+
+
 def _marginals(model: nls.Model, done) -> tuple[np.ndarray, np.ndarray]:
     """Per-device 3 x 3 covariance (n, 3, 3) and the dense K covariance padded with a zero
     row/column for held-fixed coordinates."""
@@ -104,7 +109,9 @@ def assemble(prep: Prepared, model: nls.Model, done, sigma: float, estimated: bo
         ids=ids, roles=tuple("tag" if t else "anchor" for t in prep.is_tag),
         surveyed=tuple(bool(s) for s in prep.surveyed), positions_m=fit.x.copy(),
         marginals_m2=marg, anchor_ids=tuple(ids[k] for k in anchors), anchor_cov_m2=anchor_cov,
-        outliers=tuple(found), sigma_uwb_m=float(sigma), sigma_estimated=estimated,
+        outliers=tuple(found), sigma_uwb_m=float(np.hypot(prep.links.row_sigma_m, sigma)),
+        sigma_estimated=estimated, link_sigma_m=float(sigma),
+        row_sigma_m=float(prep.links.row_sigma_m),
         warnings=tuple(warnings), relative=relative, frame=frame, success=bool(fit.converged),
         message=fit.message, chi2=float(np.sum(done.lin.s[act] ** 2)),
         dof=int(act.sum()) - n_par, iterations=fit.iterations, rounds=done.rounds,

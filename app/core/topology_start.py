@@ -10,29 +10,34 @@ from __future__ import annotations
 import numpy as np
 
 from app.core import covariance as cov
-from app.core import nls
+from app.core import links, nls
 from app.core.ranging_data import RangeData
 from app.core.topology_checks import Prepared
 
-#: sigma_UWB assumed for the first robust pass when it is to be estimated [m].
+#: Link-to-link sigma b assumed for the first robust pass when it is to be estimated [m].
 SIGMA_START_M = 0.1
 #: The robust pass only has to land in the right basin; the refits converge fully.
-_ROBUST_FTOL = 1e-5
+_ROBUST_FTOL = 1e-7
 _ROBUST_XTOL_M = 1e-4
 #: The tags-below bound stays in the least-squares refits only this far from every tag [m].
 BOUND_GAP_M = 0.3
 
 
-def make_model(prep: Prepared, sigma_uwb: float, free: np.ndarray, offset: bool) -> nls.Model:
-    mean, sig = prep.pairs.mean_sigma(prep.data, sigma_uwb)
+def make_model(prep: Prepared, b_m: float, free: np.ndarray, offset: bool) -> nls.Model:
+    """The least-squares model: one observation per link (``prep.links``) with sigma
+    sqrt(a_p + b^2), ``b_m`` the link-to-link sigma."""
+    lk = prep.links
     return nls.Model(
-        n=prep.n, pair_p=prep.pairs.i, pair_q=prep.pairs.j, pair_r_m=mean, pair_sigma_m=sig,
-        sv_dev=prep.sv_dev, sv_coord=prep.sv_coord, sv_value_m=prep.sv_value,
-        sv_sigma_m=prep.sv_sigma, free=free, eliminate=prep.eliminate, offset=offset)
+        n=prep.n, pair_p=prep.pairs.i, pair_q=prep.pairs.j, pair_r_m=lk.value_m.copy(),
+        pair_sigma_m=lk.sigma(b_m), sv_dev=prep.sv_dev, sv_coord=prep.sv_coord,
+        sv_value_m=prep.sv_value, sv_sigma_m=prep.sv_sigma, free=free,
+        eliminate=prep.eliminate, offset=offset)
 
 
-def set_sigma(model: nls.Model, prep: Prepared, sigma_uwb: float) -> None:
-    model.pair_r_m, model.pair_sigma_m = prep.pairs.mean_sigma(prep.data, sigma_uwb)
+def set_sigma(model: nls.Model, prep: Prepared, b_m: float) -> None:
+    """Set the link sigmas for link-to-link sigma ``b_m`` [m]."""
+    model.pair_r_m = prep.links.value_m.copy()
+    model.pair_sigma_m = prep.links.sigma(b_m)
 
 
 def relative_frame(x: np.ndarray, prep: Prepared) -> tuple[np.ndarray, np.ndarray, str]:
@@ -100,65 +105,93 @@ def plausible_side(x: np.ndarray, prep: Prepared) -> bool:
 
 
 def sigma_hook(prep: Prepared, state: dict):
-    """Re-estimate sigma_UWB from the active pairs that use it (eq. 15 residuals):
-    sigma^2 = sum k e^2 / sum (1 - h), k rows per pair (a pair mean has sigma / sqrt(k)).
+    """Re-estimate the link-to-link sigma b (app.core.links) from the active links.
 
-    While outliers are still being tested (``final`` False) the test uses at most 1.25 times
-    the robust scale 1.4826 median |sqrt(k) e / sqrt(1 - h)|: outliers still in the set
-    inflate the classical estimate and would hide one another. The final estimate (and the
-    covariance) is the classical one of the inliers."""
+    While outliers are still being tested (``final`` False) the test scale comes from the
+    line-of-sight side of the residuals (the short ones: NLOS only lengthens a range, so the
+    outliers still in the set do not inflate it), capped by the classical estimate. The final
+    estimate (and the covariance) is the classical one of the inliers."""
     def hook(lin: cov.Linearised, c: cov.Covariance, active: np.ndarray,
              final: bool = True) -> bool:
         model = state["model"]
         npair = model.n_pairs
-        use = active[:npair] & prep.pairs.all_default
+        use = active[:npair]
         if use.sum() < 2:
             return False
-        e = lin.s[:npair] * model.pair_sigma_m
+        e = (lin.s[:npair] * model.pair_sigma_m)[use]
         one_h = np.clip(1.0 - c.leverage[:npair][use], 1e-9, None)
-        red = float(np.sum(one_h))
-        if red <= 0.5:
+        base = prep.links.base_var_m2[use]
+        new = links.classical_b(e, base, one_h)
+        if not np.isfinite(new):
             return False
-        k = prep.pairs.count[use]
-        new = float(np.sqrt(np.sum(k * e[use] ** 2) / red))
         if not final:
-            scale = 1.4826 * float(np.median(np.abs(np.sqrt(k) * e[use] / np.sqrt(one_h))))
-            new = min(new, 1.25 * scale)
-        new = max(new, 1e-4)
+            los = links.los_side_rms_b(e, base, one_h)
+            if np.isfinite(los):
+                # clearly inflated by the outliers still in the set: the LOS side; else at
+                # most 1.25 times it (marginal residuals are often the smear of an outlier)
+                new = 1.1 * los if new > 2.0 * los else min(new, 1.25 * los)
         old = state["sigma"]
         state["sigma"] = new
         set_sigma(model, prep, new)
-        return abs(new - old) > 1e-3 * old
+        return abs(new - old) > 1e-3 * max(old, 1e-3)
     return hook
+
+
+#: Cauchy scales of the graduated redescending pass (in link sigmas), widest first.
+GNC_SCALES = (8.0, 4.0, 2.0)
+
+
+def _los_b(model: nls.Model, prep: Prepared, fit: nls.Fit) -> float:
+    """Link sigma b from the line-of-sight side of the residuals at a robust fit
+    (residuals are smaller than the errors by sqrt(1 - h), about 1 / 1.15 on average)."""
+    npair = model.n_pairs
+    lin = nls.linearise(model, fit.x, fit.offset_m)
+    e = lin.s[:npair] * model.pair_sigma_m
+    b = links.los_side_b(e, prep.links.base_var_m2, np.full(npair, 1.0 / 1.15 ** 2))
+    if not np.isfinite(b):
+        b = max(links.MAD_TO_SIGMA * float(np.median(np.abs(e))) * 1.15, 1e-4)
+    return b
 
 
 def robust(model: nls.Model, prep: Prepared, start: np.ndarray, sigma: float, est: bool,
             opts, should_stop) -> tuple[nls.Fit, float]:
-    """Robust (soft-L1) pass from ``start``; with sigma to be estimated, a robust sigma from
-    the residuals (MAD) and a second pass at that scale. Returns the fit and its sigma."""
+    """Robust pass from ``start``: soft-L1 to reach the basin, then the graduated one-sided
+    Cauchy pass of :func:`redescend`; with b to be estimated, b from the line-of-sight side
+    of the residuals before and after the graduated pass. Returns the fit and its b."""
     set_sigma(model, prep, sigma)
     zmax = z_max(start, prep) if opts.tags_below else None
     fit = nls.solve(model, start, 0.0, loss="soft_l1", f_scale=2.0, z_max=zmax,
                     ftol=_ROBUST_FTOL, xtol_m=_ROBUST_XTOL_M, should_stop=should_stop)
     if not est:
         return redescend(model, fit, zmax, should_stop), sigma
-    lin = nls.linearise(model, fit.x, fit.offset_m)
-    npair = model.n_pairs
-    e_row = lin.s[:npair] * model.pair_sigma_m * np.sqrt(prep.pairs.count)
-    # 1.15: residuals are smaller than the errors by sqrt(1 - h) on average
-    s_new = max(1.4826 * float(np.median(np.abs(e_row))) * 1.15, 1e-4)
-    set_sigma(model, prep, s_new)
-    fit = nls.solve(model, fit.x, fit.offset_m, loss="soft_l1", f_scale=2.0, z_max=zmax,
-                    ftol=_ROBUST_FTOL, xtol_m=_ROBUST_XTOL_M, should_stop=should_stop)
-    return redescend(model, fit, zmax, should_stop), s_new
+    # b stays at its start value through the graduated pass: estimated at the soft-L1
+    # estimate it would be inflated by the NLOS ranges that soft-L1 still follows
+    fit = redescend(model, fit, zmax, should_stop)
+    s_new = sigma
+    for _ in range(3):
+        b = _los_b(model, prep, fit)
+        if abs(b - s_new) < 0.05 * s_new:
+            break
+        s_new = b
+        set_sigma(model, prep, s_new)
+        fit = redescend(model, fit, zmax, should_stop, scales=GNC_SCALES[-1:])
+    return fit, s_new
 
 
-def redescend(model: nls.Model, fit: nls.Fit, zmax, should_stop) -> nls.Fit:
-    """Cauchy pass from the soft-L1 estimate: a redescending loss ignores gross NLOS
-    ranges that soft-L1 still lets pull a tag stop (two bad links out of eight)."""
-    return nls.solve(model, fit.x, fit.offset_m, loss="cauchy", f_scale=2.0, z_max=zmax,
-                     ftol=_ROBUST_FTOL, xtol_m=_ROBUST_XTOL_M, nlos=True,
-                     should_stop=should_stop)
+def redescend(model: nls.Model, fit: nls.Fit, zmax, should_stop,
+              scales: tuple = GNC_SCALES) -> nls.Fit:
+    """Graduated one-sided Cauchy passes (scales ``scales``, widest first) from a soft-L1
+    estimate: a redescending loss ignores gross NLOS ranges that soft-L1 still lets pull the
+    weak coordinates (heights), and starting it wide keeps it in the basin; only ranges
+    longer than the model get the robust loss (NLOS excess is never negative)."""
+    for k, f in enumerate(scales):
+        last = k == len(scales) - 1
+        # the wide stages only have to carry the estimate into the next basin
+        fit = nls.solve(model, fit.x, fit.offset_m, loss="cauchy", f_scale=f, z_max=zmax,
+                        ftol=_ROBUST_FTOL if last else 1e-4,
+                        xtol_m=_ROBUST_XTOL_M if last else 1e-3,
+                        max_iter=100 if last else 25, nlos=True, should_stop=should_stop)
+    return fit
 
 
 def without(data: RangeData, drop: set[str]) -> RangeData:
