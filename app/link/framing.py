@@ -33,6 +33,8 @@ _ESC_END_B = b"\xdb\xdc"
 _ESC_ESC_B = b"\xdb\xdd"
 
 PROTOCOL_VERSION = 1
+#: Versions this decoder understands: 2 added the gateway messages (docs/protocol.md).
+PROTOCOL_VERSIONS = frozenset({1, 2})
 HEADER = struct.Struct("<BBH")
 #: Largest payload a frame may carry [bytes].
 MAX_PAYLOAD = 1024
@@ -154,7 +156,7 @@ class FrameDecoder:
                 st.bad_crc += 1
                 st.dropped_bytes += n
                 continue
-            if chunk[0] != PROTOCOL_VERSION:
+            if chunk[0] not in PROTOCOL_VERSIONS:
                 st.bad_version += 1
                 st.dropped_bytes += n
                 continue

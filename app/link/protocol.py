@@ -19,6 +19,7 @@ from app.link.events import (Boot, Exchange, FinalEntry, HeardFinal, HeardHello,
 from app.link.wire import (_CFG, _REGISTRY, CalibrationRecord, Message, MsgType, Role,  # noqa: F401
                            RxDiag, Side, Status, _label, _label_bytes, _pack_config, _register, _size,
                            _text, _token_only, _unpack_config)
+from app.link.overheard import Identify, Monitor, OtaEntry, OverheardFinal, SetMonitor  # noqa: F401
 from app.core.site import UwbConfig  # noqa: F401  (re-exported for callers building SetConfig)
 
 GetInfo = _token_only("GetInfo", MsgType.GET_INFO)
@@ -241,7 +242,7 @@ class Calibration(Message):
 
 
 EVENT_TYPES = frozenset({MsgType.EXCHANGE, MsgType.HEARD_HELLO, MsgType.HEARD_RESPONSE,
-                         MsgType.HEARD_FINAL, MsgType.HEARTBEAT, MsgType.BOOT})
+                         MsgType.HEARD_FINAL, MsgType.HEARTBEAT, MsgType.BOOT, MsgType.OVERHEARD_FINAL})
 REPLY_TYPES = frozenset({MsgType.ACK, MsgType.INFO, MsgType.ANTENNA_DELAY, MsgType.CALIBRATION})
 
 _DECODERS = {t: cls.decode for t, cls in _REGISTRY.items()}

@@ -26,15 +26,18 @@ from app.core.exchange import EXCHANGE_FIELD_NAMES, TIMESTAMP_FIELDS
 from app.errors import LinkError
 from app.link import protocol as P
 from app.link.device import DeviceClient
+from app.link.otarows import overheard_rows
 from app.link.reader import LinkState, PortReader, Received
 from app.link.transport import SerialLink
 
 log = logging.getLogger(__name__)
 
 #: Columns of the exchanges CSV written by ``uwbc record``.
-CSV_COLUMNS: tuple[str, ...] = EXCHANGE_FIELD_NAMES + ("side", "slot", "reported_ppm")
+CSV_COLUMNS: tuple[str, ...] = EXCHANGE_FIELD_NAMES + ("side", "slot", "reported_ppm", "over_air",
+                                                       "reply_delay_ticks")
 
 _KINDS = {P.HeardHello: "hello", P.HeardResponse: "response", P.HeardFinal: "final",
+          P.OverheardFinal: "overheard_final",
           P.Heartbeat: "heartbeat", P.Boot: "boot"}
 
 
@@ -79,6 +82,7 @@ class PortState:
     exchanges: int = 0
     connected: bool = True
     disconnects: int = 0
+    overheard: int = 0  # exchange rows relayed over the air (overheard Finals)
 
     @property
     def device_id(self) -> str:
@@ -110,6 +114,7 @@ def exchange_row(msg: P.Exchange, time_s: float, reporter: str) -> dict:
         "temperature_c": d.temperature_c, "reporter": reporter, "seq": msg.seq,
         "side": msg.side.name.lower(), "slot": msg.slot,
         "reported_ppm": msg.clock_ppm if math.isfinite(msg.clock_ppm) else None,
+        "over_air": 0, "reply_delay_ticks": None,
     }
 
 
@@ -130,8 +135,16 @@ def event_row(msg: P.Message, time_s: float, reporter: str) -> dict:
 
 
 def exchange_key(row: dict) -> tuple:
-    """What identifies one exchange across its two reports."""
+    """What identifies one exchange across its reports."""
     return (row["initiator"], row["responder"], row["slot"], row["poll_tx"])
+
+
+def report_rank(row: dict) -> int:
+    """Which report of an exchange the CSV keeps: the responder's (six timestamps), else the
+    initiator's own, else one relayed over the air by a gateway."""
+    if row.get("side") == "responder":
+        return 2
+    return 0 if row.get("over_air") else 1
 
 
 class Deduper:
@@ -152,16 +165,24 @@ class Deduper:
         self._done_order: deque = deque()
         self.count = 0
         self.duplicates = 0
+        #: Labels of the devices on the recorder's ports (None: unknown). A relayed row of
+        #: an exchange neither of whose ends is among them has no better report to wait for.
+        self.local: frozenset | None = None
 
     def add(self, row: dict, now: float) -> None:
         key = exchange_key(row)
+        local = self.local
         if key in self.done:
             self.duplicates += 1
-        elif row.get("side") == "responder":
+        elif (row.get("side") == "responder" or (
+                local is not None and row.get("over_air") and key not in self.pending
+                and row["initiator"] not in local and row["responder"] not in local)):
             self.pending.pop(key, None)
             self._emit(key, row, now)
         elif key in self.pending:
             self.duplicates += 1
+            if report_rank(row) > report_rank(self.pending[key]):
+                self.pending[key] = row  # the initiator's own report beats a relayed one
         else:
             self.pending[key] = row
             self._pending_order.append((now, key))
@@ -204,7 +225,7 @@ def dedupe_exchanges(rows: Iterable[dict]) -> list[dict]:
     for row in rows:
         key = exchange_key(row)
         have = best.get(key)
-        if have is None or (have.get("side") != "responder" and row.get("side") == "responder"):
+        if have is None or report_rank(row) > report_rank(have):
             best[key] = row
     return list(best.values())
 
@@ -290,6 +311,7 @@ class Recorder:
                     raise
                 self.state[r.name].info = info
                 infos[r.name] = info
+            self.dedupe.local = frozenset(i.label for i in infos.values())
         return infos
 
     # --- the recording -----------------------------------------------------------------
@@ -347,6 +369,13 @@ class Recorder:
                 ex_rows.append(row)
                 st.exchanges += 1
                 self.dedupe.add(row, it.time_s)
+            elif isinstance(msg, P.OverheardFinal):
+                rows = overheard_rows(msg, t, st.device_id)
+                ex_rows += rows
+                st.exchanges += len(rows)
+                st.overheard += len(rows)
+                for row in rows:
+                    self.dedupe.add(row, it.time_s)
             else:
                 self.events += 1
                 ev_rows.append(event_row(msg, t, st.device_id))
@@ -387,6 +416,7 @@ class Recorder:
             r = next(x for x in self.readers if x.name == p)
             out[p] = {"device": st.device_id, "eui64": st.info.eui64 if st.info else None,
                       "received": st.loss.received, "exchange_reports": st.exchanges,
+                      "overheard": st.overheard,
                       "lost": st.loss.lost, "boots": st.loss.boots, "disconnects": st.disconnects,
                       "bad_frames": r.decoder.stats.rejected, "bad_messages": r.stats.bad_messages}
         return out

@@ -30,6 +30,8 @@ class MsgType(IntEnum):
     READ_CALIBRATION = 0x09
     REBOOT = 0x0A
     SET_LABEL = 0x0B
+    SET_MONITOR = 0x0C
+    IDENTIFY = 0x0D
     ACK = 0x40
     INFO = 0x41
     ANTENNA_DELAY = 0x42
@@ -40,6 +42,7 @@ class MsgType(IntEnum):
     HEARD_FINAL = 0x83
     HEARTBEAT = 0x84
     BOOT = 0x85
+    OVERHEARD_FINAL = 0x86
 
 
 class Role(IntEnum):
@@ -199,9 +202,15 @@ def _register(cls):
 
 
 class Message:
-    """Base of every message: ``encode()`` gives the frame bytes."""
+    """Base of every message: ``encode()`` gives the frame bytes.
+
+    ``VERSION`` is the protocol version that introduced the message type; its frames carry
+    that version byte, so a host or device that only knows version 1 counts a version-2 frame
+    as an unknown version and skips it instead of misreading it.
+    """
 
     TYPE: MsgType
+    VERSION = 1
     __slots__ = ()
 
     def payload(self) -> bytes:  # pragma: no cover - every subclass overrides
@@ -209,7 +218,7 @@ class Message:
 
     def encode(self) -> bytes:
         """The complete wire frame of this message."""
-        return encode_frame(int(self.TYPE), self.payload())
+        return encode_frame(int(self.TYPE), self.payload(), self.VERSION)
 
 
 def _token_only(name: str, msg_type: MsgType):

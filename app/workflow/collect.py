@@ -5,7 +5,8 @@ topology need: one row per exchange (the responder's report, which has all six t
 its DS-TWR range (paper eq. 2), the responder's clock rate relative to the initiator's
 (eq. 5), the RX level, the host time it arrived and, for exchanges with the tag, the tag
 stop it was recorded at. Exchanges whose responder is not on USB are kept from the
-initiator's report (its clock-corrected SS-TWR range, eq. 7), since no other report exists.
+initiator's report (its clock-corrected SS-TWR range, eq. 7), its own or relayed over the air
+by a gateway (an overheard Final), since no other report exists.
 """
 
 from __future__ import annotations
@@ -128,8 +129,11 @@ class Collector:
                 if None not in st:
                     full.append((r, st))
             elif side == "initiator" and r.get("responder") not in self.usb:
+                # The initiator's own report or one a gateway relayed (over_air): its eq. 7
+                # range. Without the responder's clock factor (the pair's first exchange) the
+                # range is eq. 1, off by c D_B ppm / 2 (metres): not kept.
                 rng = r.get("range_m")
-                if rng is not None and rng == rng:
+                if rng is not None and rng == rng and r.get("reported_ppm") is not None:
                     half.append(r)
         if not full and not half:
             return 0

@@ -217,7 +217,10 @@ class Network:
         addr_index = {d.short_addr: d.index for d in devs}
         resp_idx = [addr_index[a] for a in chosen if a in addr_index]
         audience = [j for j in range(len(devs)) if j != i and self._hears(ini, devs[j])]
-        listeners = [j for j in audience if devs[j].role == P.Role.LISTENER and devs[j].spec.usb]
+        # Devices in monitor mode with a host to report to: Finals always, Hellos and
+        # Responses only when they report everything (listeners by default).
+        monitors = [j for j in audience if devs[j].monitor and devs[j].has_port]
+        listeners = [j for j in monitors if devs[j].monitor == P.Monitor.ALL]
         # --- Hello and Poll
         poll_tx = self._tx_stamp(i, t)
         poll_rx: dict[int, tuple] = {}
@@ -259,7 +262,7 @@ class Network:
             if got is not None:
                 resp_rx[r] = got
                 ini.labels[rf.short_addr] = rf.label
-            for j in listeners:
+            for j in monitors:
                 if j == r:
                     continue
                 heard = self._receive(r, j, t_dep, _SYM_FACTOR)
@@ -267,6 +270,8 @@ class Network:
                     ts, bud = heard
                     fw = devs[j]
                     fw.labels[rf.short_addr] = rf.label
+                    if fw.monitor != P.Monitor.ALL:
+                        continue
                     diag = self._diag(bud, fw)
                     fw.emit(lambda seq, fw=fw, ts=ts, diag=diag, rf=rf, rd=reply_delay, ppm=ppm: P.HeardResponse(
                         seq, rf.short_addr, rf.label, ini.short_addr, slot, int(ts) % WRAP_40, rd, ppm, diag))
@@ -281,10 +286,10 @@ class Network:
             r_a = resp_rx[r][0] - poll_tx
             f_ab = 1.0 / (1.0 + ppm * 1e-6) if math.isfinite(ppm) else 1.0
             tof = 0.5 * (r_a - reply_delay * f_ab)  # eq. 7 (eq. 1 when the factor is unknown)
-            entries.append((r, tof))
             ini.exchanges += 1
             bud = resp_rx[r][1]
             diag = self._diag(bud, ini)
+            entries.append((r, tof, reply_delay, ppm, diag))
             ts = (int(poll_tx) % WRAP_40, None, None, int(resp_rx[r][0]) % WRAP_40, int(final_stamp) % WRAP_40, None)
             rf = devs[r]
             ini.emit(lambda seq, ts=ts, rf=rf, tof=tof, ppm=ppm, diag=diag: P.Exchange(
@@ -311,19 +316,23 @@ class Network:
             rf.emit(lambda seq, rf=rf, ts=ts, tof=tof, ppm=ppm_now, diag=diag: P.Exchange(
                 seq, P.Side.RESPONDER, ini.short_addr, rf.short_addr, rf.label_of(ini.short_addr), rf.label,
                 slot, ts, tof * TICK_S * C_M_S, ppm, diag))
-        if listeners:
-            fin_entries = tuple(P.FinalEntry(devs[r].short_addr, int(resp_rx[r][0]) % WRAP_40, tof)
-                                for r, tof in entries)
-            for j in listeners:
+        if monitors:
+            # The version-2 Final: per responder its Response RX time, the reply delay and clock
+            # factor it sent, the eq. 7 ToF and the initiator's RX level of the Response.
+            air = tuple((devs[r].short_addr, int(resp_rx[r][0]) % WRAP_40, rd, tof, ppm, dg.rssi_dbm, dg.fp_dbm)
+                        for r, tof, rd, ppm, dg in entries)
+            ptx, ftx = int(poll_tx) % WRAP_40, int(final_stamp) % WRAP_40
+            for j in monitors:
                 got = self._receive(i, j, t_fin, _SYM_FACTOR)
                 if got is None:
                     continue
                 ts, bud = got
                 fw = devs[j]
                 diag = self._diag(bud, fw)
-                fw.emit(lambda seq, ts=ts, diag=diag: P.HeardFinal(
-                    seq, ini.short_addr, slot, int(ts) % WRAP_40, int(poll_tx) % WRAP_40,
-                    int(final_stamp) % WRAP_40, fin_entries, diag))
+                fw.emit(lambda seq, fw=fw, ts=ts, diag=diag: P.OverheardFinal(
+                    seq, ini.short_addr, fw.label_of(ini.short_addr), slot, int(ts) % WRAP_40, ptx, ftx,
+                    tuple(P.OtaEntry(a, fw.label_of(a), rx, rd if rd >= 0 else None, tof, ppm, q, f)
+                          for a, rx, rd, tof, ppm, q, f in air), diag))
 
 
 def _exchange_factor(k: int) -> float:

@@ -62,6 +62,7 @@ class SimFirmware:
         self.calibration: dict[tuple[int, int], P.CalibrationRecord] = {}
         self.config = config
         self.role = P.Role.from_site(spec.role)
+        self.monitor = P.Monitor.ALL if self.role == P.Role.LISTENER else P.Monitor.OFF
         self.antenna_delay = (DEFAULT_ANTENNA_DELAY_TICKS, DEFAULT_ANTENNA_DELAY_TICKS)
         self.boot_count = 0
         self.buffer_limit = BUFFER_EVENTS
@@ -83,8 +84,19 @@ class SimFirmware:
         self.buffering = False  # a host session is active: keep events for it
         self._replies: dict[int, P.Message] = {}
         self.reboot_at: float | None = None
+        self.identify_until = float("-inf")
+        self.identify_count = 0
 
     # --- identity ----------------------------------------------------------------------
+    @property
+    def has_port(self) -> bool:
+        """True while the device has a USB port (its events can reach a host)."""
+        return self.spec.usb
+
+    def identifying(self, now: float) -> bool:
+        """True while the LEDs blink and the buzzer beeps (Identify)."""
+        return now < self.identify_until
+
     @property
     def short_addr(self) -> int:
         return self.spec.short_addr
@@ -131,7 +143,7 @@ class SimFirmware:
         seq = self.seq
         self.seq = (self.seq + 1) & 0xFFFFFFFF
         self.generated += 1
-        if not self.spec.usb:
+        if not self.has_port:
             return
         if not self.buffering:
             self.drops.no_host += 1
@@ -201,5 +213,12 @@ class SimFirmware:
             return ok
         if isinstance(msg, P.Reboot):
             self.reboot_at = now + 0.2
+            return ok
+        if isinstance(msg, P.SetMonitor):
+            self.monitor = msg.level
+            return ok
+        if isinstance(msg, P.Identify):
+            self.identify_until = now + msg.seconds
+            self.identify_count += 1
             return ok
         return P.Ack(token, int(msg.TYPE), P.Status.UNSUPPORTED)

@@ -38,6 +38,10 @@ DRAIN_TIMEOUT_S = 5.0
 DRAIN_SETTLE_S = 0.05
 #: Frames taken from the device buffer into the port's write queue at most.
 WRITE_QUEUE = 64
+#: What a USB 2.0 full-speed CDC link carries [bytes per simulated second]: 19 bulk packets
+#: of 64 bytes per 1 ms frame is 1.216 MB/s on an idle bus; about 1 MB/s in practice. The
+#: device writes no faster; what it cannot send waits in its buffer.
+USB_CDC_BYTES_PER_S = 1_000_000
 
 
 class PtyPort:
@@ -67,6 +71,9 @@ class PtyPort:
         self._drop_next = 0
         self._corrupt_next = 0
         self.unplugs = 0
+        self.cdc_bytes_per_s = USB_CDC_BYTES_PER_S
+        self._budget = 0.0
+        self._budget_t: float | None = None
 
     # --- plug / unplug -----------------------------------------------------------------
     def plug(self) -> None:
@@ -89,6 +96,7 @@ class PtyPort:
         self.sent.clear()
         self.decoder.reset()
         self.replug_at = None
+        self._budget_t = None
         log.info("%s: plugged at %s -> %s", self.fw.spec.id, self.link_path, self.slave_name)
 
     def unplug(self, now: float, seconds: float | None = None) -> None:
@@ -228,8 +236,19 @@ class PtyPort:
             elif pkt[0] & TIOCPKT_FLUSHREAD:
                 self._became_ready()
         if self.ready:
+            self._refill(now)
             self._write_out()
         return commands
+
+    def _refill(self, now: float) -> None:
+        """Byte budget of the USB link since the last pass (at most one second's worth)."""
+        last = self._budget_t
+        self._budget_t = now
+        if last is None:
+            self._budget = min(self.cdc_bytes_per_s, 65536.0)
+            return
+        rate = self.cdc_bytes_per_s
+        self._budget = min(rate, self._budget + max(0.0, now - last) * rate)
 
     def _became_ready(self) -> None:
         if not self.ready:
@@ -265,8 +284,8 @@ class PtyPort:
         """Write queued frames; a frame the kernel takes only partly is continued next time."""
         self._fill()
         q = self._wq
-        while q:
-            chunk = b"".join(item[1] for item in list(q)[:64])
+        while q and self._budget >= 1:
+            chunk = b"".join(item[1] for item in list(q)[:64])[:int(self._budget)]
             try:
                 n = os.write(self.master, chunk)
             except (BlockingIOError, InterruptedError):
@@ -275,6 +294,7 @@ class PtyPort:
                 return
             pos = self.written
             self.written += n
+            self._budget -= n
             left = n
             while q and left >= len(q[0][1]):
                 tag, data = q.popleft()
