@@ -126,3 +126,15 @@ class DeviceClient:
     def reboot(self) -> None:
         """Reboot the device (acknowledged before it restarts)."""
         self._ack(P.Reboot, "reboot")
+
+    def set_monitor(self, level: P.Monitor) -> None:
+        """What the device reports of the traffic it overhears (protocol version 2): an anchor
+        with ``Monitor.FINALS`` becomes a gateway for the radio-only devices around it."""
+        self._ack(lambda t: P.SetMonitor(t, P.Monitor(level)), "set monitor")
+
+    def identify(self, seconds: int = 5) -> None:
+        """Blink the LEDs and beep for ``seconds`` (protocol version 2), so the technician
+        finds which box this is; 0 stops."""
+        if not 0 <= int(seconds) <= 255:
+            raise ValueError(f"identify for {seconds} s: expected 0 ... 255")
+        self._ack(lambda t: P.Identify(t, int(seconds)), "identify")

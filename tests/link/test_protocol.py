@@ -34,6 +34,10 @@ MESSAGES = [
     P.HeardFinal(21, 0x1234, 300, 3000, 1, 5, (P.FinalEntry(0x5678, 4, 640.5),), D),
     P.Heartbeat(22, 5000, 3, 0, 120, True),
     P.Boot(0, "DECA0123456789AB", 0x89AB, "A1", 2, 1),
+    P.SetMonitor(23, P.Monitor.FINALS), P.Identify(24, 5),
+    P.OverheardFinal(25, 0x1234, "A1", 300, 3000, 1, 5, (
+        P.OtaEntry(0x5678, "A2", 4, 31232, 640.5, -1.5, -80.25, -81.75),
+        P.OtaEntry(0x9ABC, "9ABC", 6, None, 700.25, float("nan"), -90.0, -95.5)), D),
 ]
 GOLDEN = [
     ('GetInfo', 'c0010102000100b83fc0'),
@@ -59,6 +63,9 @@ GOLDEN = [
     ('HeardFinal', 'c0018343001500000034122c01b80b000000000000010000000000000005000000000000000178560400000000000000002020448ee0dfdf68060000401fa41fdc1e7b002800f6093149c0'),
     ('Heartbeat', 'c0018413001600000088130000030000000000780000000151c5c0'),
     ('Boot', 'c00185210000000000deca0123456789abab8941310000000000000000000000000000020001b3b8c0'),
+    ('SetMonitor', 'c0020c0300170001cea2c0'),
+    ('Identify', 'c0020d0300180005dbdd8bc0'),
+    ('OverheardFinal', 'c002869900190000003412413100000000000000000000000000002c01b80b00000000000001000000000000000500000000000000027856413200000000000000000000000000000400000000000000007a0000002020440000dbdcbfa7e011e0bc9a394142430000000000000000000000000600000000000000ffffffff00102f440000dbdc7fd8dcb2da8ee0dfdf68060000401fa41fdc1e7b002800f6098c2ec0'),
 ]
 
 
@@ -68,7 +75,10 @@ def _same(a, b) -> bool:
         return False
     for name in a.__dataclass_fields__:
         x, y = getattr(a, name), getattr(b, name)
-        if isinstance(x, float) and math.isnan(x):
+        if isinstance(x, tuple) and x and hasattr(x[0], "__dataclass_fields__"):
+            if len(x) != len(y) or not all(_same(u, v) for u, v in zip(x, y)):
+                return False
+        elif isinstance(x, float) and math.isnan(x):
             if not (isinstance(y, float) and math.isnan(y)):
                 return False
         elif x != y:
@@ -159,11 +169,16 @@ def test_bad_values_are_protocol_errors():
 FRAMES = [m.encode() for m in MESSAGES]
 
 
+def _reencode(t: int, p: bytes) -> bytes:
+    cls = P._REGISTRY.get(t)
+    return encode_frame(t, p, cls.VERSION if cls is not None else 1)
+
+
 def _decode_all(chunks) -> list[bytes]:
     dec = FrameDecoder()
     out = []
     for c in chunks:
-        out += [encode_frame(t, p) for t, p in dec.feed(c)]
+        out += [_reencode(t, p) for t, p in dec.feed(c)]
         assert dec.pending <= MAX_ENCODED
     return out
 
@@ -177,7 +192,7 @@ def test_a_dropped_byte_loses_only_that_frame():
     broken = FRAMES[16][:30] + FRAMES[16][31:]
     dec = FrameDecoder()
     got = dec.feed(FRAMES[15] + broken + FRAMES[17])
-    assert [encode_frame(t, p) for t, p in got] == [FRAMES[15], FRAMES[17]]
+    assert [_reencode(t, p) for t, p in got] == [FRAMES[15], FRAMES[17]]
     assert dec.stats.rejected == 1
 
 
@@ -258,3 +273,42 @@ def test_any_single_byte_drop_loses_at_most_that_frame(i, where):
     got = _decode_all([stream])
     assert got[0] == FRAMES[0] and got[-1] == FRAMES[1]
     assert len(got) == 2
+
+
+# --- protocol version 2: the gateway messages ----------------------------------------------
+
+def test_overheard_final_fields_sit_where_the_document_says():
+    """Built field by field from docs/protocol.md ("Version 2"), not with the codec."""
+    msg = MESSAGES[-1]
+    head = struct.pack("<IH16sHQQQB", 25, 0x1234, b"A1", 300, 3000, 1, 5, 2)
+    e1 = struct.pack("<H16sQIffhh", 0x5678, b"A2", 4, 31232, 640.5, -1.5, -8025, -8175)
+    e2 = struct.pack("<H16sQIffhh", 0x9ABC, b"9ABC", 6, 0xFFFFFFFF, 700.25, float("nan"), -9000, -9550)
+    assert msg.payload() == head + e1 + e2 + D.pack()
+    frame = msg.encode()
+    assert frame[1] == 2 and frame[2] == 0x86  # version-2 frame, type byte
+    back = P.decode_message(0x86, msg.payload())
+    assert back.entries[0].reply_delay_ticks == 31232 and back.entries[1].reply_delay_ticks is None
+    assert math.isnan(back.entries[1].clock_ppm)
+    # ToF in ticks times 15.65 ps times c in air (the initiator's eq. 7 range)
+    assert back.entries[0].range_m == pytest.approx(640.5 / (128 * 499.2e6) * 299_702_547.0, rel=1e-12)
+
+
+def test_version_1_frames_are_unchanged_and_unknown_versions_are_skipped():
+    assert [f[1] for f in FRAMES] == [1] * 23 + [2] * 3  # the version-1 messages keep byte 1
+    body = bytearray(encode_frame(0x86, MESSAGES[-1].payload(), 3))
+    dec = FrameDecoder()
+    assert dec.feed(bytes(body) + FRAMES[0]) == [(0x01, MESSAGES[0].payload())]
+    assert dec.stats.bad_version == 1
+
+
+def test_overheard_final_rejects_bad_entries():
+    good = MESSAGES[-1].payload()
+    with pytest.raises(ProtocolError, match="payload"):
+        P.decode_message(0x86, good[:-1])
+    no_rx = bytearray(good)
+    off = struct.calcsize("<IH16sHQQQB") + 18
+    no_rx[off:off + 8] = b"\xff" * 8
+    with pytest.raises(ProtocolError, match="Response time"):
+        P.decode_message(0x86, bytes(no_rx))
+    with pytest.raises(ProtocolError, match="level 7"):
+        P.decode_message(0x0C, struct.pack("<HB", 1, 7))

@@ -282,6 +282,9 @@ class Simulator:
             d["short_addr"] = fw.short_addr
             d["label"] = fw.label
             d["antenna_delay"] = list(fw.antenna_delay)
+            d["monitor"] = int(fw.monitor)
+            d["identify_count"] = fw.identify_count
+            d["identifying"] = fw.identifying(now)
         doc["bias"] = {k: getattr(net.radio.bias, k) for k in ("a1", "a2", "a3", "a4")}
         doc["speed_of_light_m_s"] = 299_702_547.0
         return {"site": doc}
