@@ -91,8 +91,13 @@ def test_record_selects_devices_of_the_ports_file_by_id(simulated):
     assert proc.returncode == 0, proc.stderr
     assert "from 2 port(s)" in proc.stderr.splitlines()[-1]
     with out.open() as fh:
-        reporters = {r["reporter"] for r in csv.DictReader(fh)}
-    assert reporters == {"A2"}  # the listener reports overheard traffic, not exchanges
+        rows = list(csv.DictReader(fh))
+    assert {r["reporter"] for r in rows} == {"A2", "L1"}
+    # the listener relays the overheard Finals: exchanges A2 took no part in, marked over-the-air
+    relayed = [r for r in rows if r["reporter"] == "L1"]
+    assert all(r["over_air"] == "1" for r in relayed)
+    assert any("A2" not in (r["initiator"], r["responder"]) for r in relayed)
+    assert all(r["over_air"] == "0" for r in rows if r["reporter"] == "A2")
 
 
 def test_record_continues_through_an_unplug(simulated):
