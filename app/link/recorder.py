@@ -26,6 +26,7 @@ from app.core.exchange import EXCHANGE_FIELD_NAMES, TIMESTAMP_FIELDS
 from app.errors import LinkError
 from app.link import protocol as P
 from app.link.device import DeviceClient
+from app.link.devtime import DeviceClock
 from app.link.otarows import overheard_rows
 from app.link.reader import LinkState, PortReader, Received
 from app.link.transport import SerialLink
@@ -34,7 +35,7 @@ log = logging.getLogger(__name__)
 
 #: Columns of the exchanges CSV written by ``uwbc record``.
 CSV_COLUMNS: tuple[str, ...] = EXCHANGE_FIELD_NAMES + ("side", "slot", "reported_ppm", "over_air",
-                                                       "reply_delay_ticks")
+                                                       "reply_delay_ticks", "measured_s")
 
 _KINDS = {P.HeardHello: "hello", P.HeardResponse: "response", P.HeardFinal: "final",
           P.OverheardFinal: "overheard_final",
@@ -83,6 +84,7 @@ class PortState:
     connected: bool = True
     disconnects: int = 0
     overheard: int = 0  # exchange rows relayed over the air (overheard Finals)
+    clock: DeviceClock = field(default_factory=DeviceClock)
 
     @property
     def device_id(self) -> str:
@@ -230,7 +232,8 @@ def dedupe_exchanges(rows: Iterable[dict]) -> list[dict]:
     return list(best.values())
 
 
-_DIGITS = {name: (6 if name in ("time_s", "range_m", "reported_ppm") else 2) for name in CSV_COLUMNS}
+_DIGITS = {name: (6 if name in ("time_s", "range_m", "reported_ppm", "measured_s") else 2)
+           for name in CSV_COLUMNS}
 _FORMATS = tuple((name, f"{{:.{_DIGITS[name]}f}}") for name in CSV_COLUMNS)
 
 
@@ -260,20 +263,22 @@ class Recorder:
     link_factory : builds each port's Link.
     progress : called with a :class:`Progress` about once a second.
     should_stop : polled; True ends the recording early.
+    device_rate : device seconds per host second (1; a simulation's speed), for the
+        ``measured_s`` of each row (app/link/devtime.py).
     """
 
     def __init__(self, ports: list[str], journal=None, *, link_factory=SerialLink,
                  queue_size: int = 50_000, progress: Callable[[Progress], None] | None = None,
                  should_stop: Callable[[], bool] | None = None, clock=time.monotonic,
                  batch: int = 2000, sink: Callable[[dict], None] | None = None,
-                 window_s: float = 30.0) -> None:
+                 window_s: float = 30.0, device_rate: float = 1.0) -> None:
         if not ports:
             raise ValueError("no port to record from")
         self.ports = list(dict.fromkeys(ports))
         self.journal = journal
         self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self.readers = [PortReader(p, self.queue, link_factory=link_factory, clock=clock) for p in self.ports]
-        self.state = {p: PortState(p) for p in self.ports}
+        self.state = {p: PortState(p, clock=DeviceClock(device_rate)) for p in self.ports}
         self.progress = progress
         self.should_stop = should_stop or (lambda: False)
         self.clock = clock
@@ -364,13 +369,17 @@ class Recorder:
             msg = it.message
             st.loss.see(msg.seq, boot=isinstance(msg, P.Boot))
             t = it.time_s - self.t0
+            measured = st.clock.see(msg, it.time_s) - self.t0
             if isinstance(msg, P.Exchange):
                 row = exchange_row(msg, t, st.device_id)
+                row["measured_s"] = measured
                 ex_rows.append(row)
                 st.exchanges += 1
                 self.dedupe.add(row, it.time_s)
             elif isinstance(msg, P.OverheardFinal):
                 rows = overheard_rows(msg, t, st.device_id)
+                for row in rows:
+                    row["measured_s"] = measured
                 ex_rows += rows
                 st.exchanges += len(rows)
                 st.overheard += len(rows)

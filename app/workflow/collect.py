@@ -32,7 +32,8 @@ class Exchanges:
     """A snapshot of collected exchanges (read-only arrays, all shape (n,)).
 
     ids : device ids; a, b : int indices into ``ids`` of initiator and responder.
-    time_s : host receive time [s, monotonic clock]. range_m : DS-TWR range (eq. 2), or the
+    time_s : when the device measured it, on the host's monotonic clock [s] (the recorder's
+    ``measured_s``, from the device's heartbeats; the receive time when unknown). range_m : DS-TWR range (eq. 2), or the
     initiator's SS-TWR (eq. 7) where ``ds`` is False. rssi_dbm : RX level of the reporter.
     ppm : responder clock rate relative to the initiator's [ppm] (NaN unknown).
     stop : index into ``stops`` of the tag stop the exchange belongs to, -1 for none.
@@ -162,7 +163,8 @@ class Collector:
             x, y = r["initiator"], r["responder"]
             a[k] = ids[x] if x in ids else ids.setdefault(x, len(ids))
             b[k] = ids[y] if y in ids else ids.setdefault(y, len(ids))
-            t[k] = r["time_s"]
+            m = r.get("measured_s")
+            t[k] = r["time_s"] if m is None else m
             q = r.get("rssi_dbm")
             rssi[k] = q if q is not None else np.nan
         t += t0

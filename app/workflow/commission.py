@@ -125,9 +125,13 @@ class _Run:
             self.say(-1, f"{dev}: link {'back' if up else 'lost; waiting for it to come back'}")
 
         self.station = Station({d.id: d.port for d in self.ranging.values()}, self.writer,
-                               self.data, on_link=on_link)
+                               self.data, on_link=on_link, device_rate=opts.speed)
         self.station.start()
         self.ranging_now = set(self.ranging)
+
+    def port_ids(self) -> list[str]:
+        """Devices whose own reports arrive on the station's ports."""
+        return [d.id for d in self.session.devices]
 
     def set_ranging(self, active: set[str]) -> None:
         """Only ``active`` devices range (a pair on the bench; everything when mounted)."""
@@ -216,7 +220,7 @@ class _Run:
     # --- 3. topology discovery -------------------------------------------------------------
     def topology(self):
         s, opts, st = self.session, self.opts, self.station
-        topo = Collector([d.id for d in s.devices], self.tags)
+        topo = Collector(self.port_ids(), self.tags)
         st.set_collector(topo)
         tag = self.tags[0]
         stops = list(opts.stops) if opts.stops is not None else list(range(len(self.site.tag_path)))
@@ -336,8 +340,11 @@ def commission(site_path, survey_path, out_dir, store, options: CommissionOption
     """
     opts = options or CommissionOptions()
     site, check, out = check_inputs(site_path, survey_path, out_dir, opts)
-    run = _Run(site, check, out, store, opts, progress or (lambda f, t: None),
-               should_stop or (lambda: False))
+    from app.workflow.gateway import GatewayRun, radio_only
+
+    run = (GatewayRun if radio_only(site) else _Run)(site, check, out, store, opts,
+                                                     progress or (lambda f, t: None),
+                                                     should_stop or (lambda: False))
     try:
         run.connect()
         run.calibrate()

@@ -117,17 +117,19 @@ class Station:
     journal : the session's JournalWriter (or None: nothing journaled).
     collector : receives every exchange.
     on_link : called with (device id, connected) when a link is lost or comes back.
+    device_rate : device seconds per host second (a simulation's speed; 1 for real devices):
+        the collector places each exchange at the time its device measured it.
     """
 
     def __init__(self, ports: Mapping[str, str], journal, collector: Collector, *,
                  on_link: Callable[[str, bool], None] | None = None,
-                 link_factory=SerialLink) -> None:
+                 link_factory=SerialLink, device_rate: float = 1.0) -> None:
         self.ports = dict(ports)
         self._by_port = {p: d for d, p in self.ports.items()}
         self.collector = collector
         self._rows: list[dict] = []
         self.recorder = Recorder(list(self.ports.values()), journal, link_factory=link_factory,
-                                 sink=self._rows.append, window_s=0.0)
+                                 sink=self._rows.append, window_s=0.0, device_rate=device_rate)
         self.on_link = on_link
         self._connected = {d: True for d in self.ports}
         self.started = False

@@ -95,7 +95,8 @@ class Network:
                 self._housekeeping(t, fw)
                 self._push(t + HEARTBEAT_S, 0, i)
             elif kind == 2:  # power back after a reboot
-                fw.boot(t, 1)
+                if fw.powered:
+                    fw.boot(t, 1)
             else:
                 self._slot_attempt(t, i)
         self.now = max(self.now, until)

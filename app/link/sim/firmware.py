@@ -86,12 +86,14 @@ class SimFirmware:
         self.reboot_at: float | None = None
         self.identify_until = float("-inf")
         self.identify_count = 0
+        self.bench = False  # plugged in at the bench (a radio-only device on a USB port for now)
+        self.powered = True
 
     # --- identity ----------------------------------------------------------------------
     @property
     def has_port(self) -> bool:
         """True while the device has a USB port (its events can reach a host)."""
-        return self.spec.usb
+        return self.spec.usb or self.bench
 
     def identifying(self, now: float) -> bool:
         """True while the LEDs blink and the buzzer beeps (Identify)."""
