@@ -85,6 +85,8 @@ class PortState:
     disconnects: int = 0
     overheard: int = 0  # exchange rows relayed over the air (overheard Finals)
     clock: DeviceClock = field(default_factory=DeviceClock)
+    #: Events the device still had buffered at its last heartbeat received (its backlog).
+    backlog: int | None = None
 
     @property
     def device_id(self) -> str:
@@ -386,6 +388,8 @@ class Recorder:
                 for row in rows:
                     self.dedupe.add(row, it.time_s)
             else:
+                if isinstance(msg, P.Heartbeat):
+                    st.backlog = msg.buffered
                 self.events += 1
                 ev_rows.append(event_row(msg, t, st.device_id))
         self.reports += len(ex_rows)

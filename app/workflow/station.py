@@ -196,6 +196,16 @@ class Station:
                 return client(r)
         raise LinkError(f"{device_id}: not recorded by this station")
 
+    def backlog(self, device_id: str) -> int | None:
+        """Events the device still had to deliver at its last heartbeat (None: none seen):
+        after a replug, a gateway's buffered reports are all in once this is small again."""
+        return self.recorder.state[self.ports[device_id]].backlog
+
+    def catch_up(self, device_id: str, timeout_s: float, below: int = 50) -> bool:
+        """Pump until the device is connected and its backlog is below ``below`` events."""
+        return self.run_until(lambda: self.connected(device_id) and (self.backlog(device_id) or 0) < below,
+                              timeout_s)
+
     @property
     def lost(self) -> int:
         return self.recorder.lost
