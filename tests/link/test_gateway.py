@@ -135,7 +135,8 @@ def test_rows_keep_the_best_report_of_each_exchange(recorded):
 def test_the_gateway_writes_within_a_usb_cdc_link(recorded):
     _site, _rows, _truth, stats, _rec = recorded
     gw = stats["devices"]["GW"]
-    assert gw["dropped"]["total"] == 0
+    # never dropped for want of link capacity (what the host closed its port on is not counted)
+    assert gw["dropped"]["overflow"] == 0
     assert gw["port"]["written_bytes"] <= USB_CDC_BYTES_PER_S * stats["sim_time_s"]
     # and it carried the whole network's ranging: about one Final per slot
     assert gw["generated"] > 0.5 * stats["network"]["slots"]

@@ -262,6 +262,9 @@ class Simulator:
         handler = getattr(self, f"_cmd_{request['cmd']}", None)
         if handler is None:
             return {"ok": False, "error": f"unknown command {request['cmd']!r}"}
+        # The network catches up first, so what the request changes (a device moved, a cable
+        # pulled) takes effect now, not back at the loop's last step.
+        self.network.advance(self.sim_time())
         try:
             return {"ok": True, **(handler(request) or {})}
         except (InputError, ValueError, TypeError, KeyError) as exc:
