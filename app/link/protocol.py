@@ -20,6 +20,7 @@ from app.link.wire import (_CFG, _REGISTRY, CalibrationRecord, Message, MsgType,
                            RxDiag, Side, Status, _label, _label_bytes, _pack_config, _register, _size,
                            _text, _token_only, _unpack_config)
 from app.link.overheard import Identify, Monitor, OtaEntry, OverheardFinal, SetMonitor  # noqa: F401
+from app.link.relay import Position, ReadPosition, Relay, RelayReply, WritePosition  # noqa: F401
 from app.core.site import UwbConfig  # noqa: F401  (re-exported for callers building SetConfig)
 
 GetInfo = _token_only("GetInfo", MsgType.GET_INFO)
@@ -243,7 +244,8 @@ class Calibration(Message):
 
 EVENT_TYPES = frozenset({MsgType.EXCHANGE, MsgType.HEARD_HELLO, MsgType.HEARD_RESPONSE,
                          MsgType.HEARD_FINAL, MsgType.HEARTBEAT, MsgType.BOOT, MsgType.OVERHEARD_FINAL})
-REPLY_TYPES = frozenset({MsgType.ACK, MsgType.INFO, MsgType.ANTENNA_DELAY, MsgType.CALIBRATION})
+REPLY_TYPES = frozenset({MsgType.ACK, MsgType.INFO, MsgType.ANTENNA_DELAY, MsgType.CALIBRATION,
+                         MsgType.RELAY_REPLY, MsgType.POSITION})
 
 _DECODERS = {t: cls.decode for t, cls in _REGISTRY.items()}
 

@@ -38,7 +38,11 @@ MESSAGES = [
     P.OverheardFinal(25, 0x1234, "A1", 300, 3000, 1, 5, (
         P.OtaEntry(0x5678, "A2", 4, 31232, 640.5, -1.5, -80.25, -81.75),
         P.OtaEntry(0x9ABC, "9ABC", 6, None, 700.25, float("nan"), -90.0, -95.5)), D),
+    P.Relay(26, 0x5678, P.WritePosition(9, 1500, -2500, 4100)),
+    P.RelayReply(26, 0x5678, P.Ack(9, 0x0F, P.Status.OK)),
+    P.WritePosition(27, 1500, -2500, 4100), P.ReadPosition(28), P.Position(29, P.Status.OK, 1500, -2500, 4100),
 ]
+OF_MSG = next(m for m in MESSAGES if isinstance(m, P.OverheardFinal))
 GOLDEN = [
     ('GetInfo', 'c0010102000100b83fc0'),
     ('SetConfig', 'c001020900020005408000901a1e3c81c0'),
@@ -66,6 +70,11 @@ GOLDEN = [
     ('SetMonitor', 'c0020c0300170001cea2c0'),
     ('Identify', 'c0020d0300180005dbdd8bc0'),
     ('OverheardFinal', 'c002869900190000003412413100000000000000000000000000002c01b80b00000000000001000000000000000500000000000000027856413200000000000000000000000000000400000000000000007a0000002020440000dbdcbfa7e011e0bc9a394142430000000000000000000000000600000000000000ffffffff00102f440000dbdc7fd8dcb2da8ee0dfdf68060000401fa41fdc1e7b002800f6098c2ec0'),
+    ('Relay', 'c0020e13001a0078560f0900dc0500003cf6ffff04100000593ec0'),
+    ('RelayReply', 'c0024409001a0078564009000f0067acc0'),
+    ('WritePosition', 'c0020f0e001b00dc0500003cf6ffff04100000dbdcb0c0'),
+    ('ReadPosition', 'c0021002001c007c2ac0'),
+    ('Position', 'c002450f001d0000dc0500003cf6ffff04100000dfccc0'),
 ]
 
 
@@ -279,7 +288,7 @@ def test_any_single_byte_drop_loses_at_most_that_frame(i, where):
 
 def test_overheard_final_fields_sit_where_the_document_says():
     """Built field by field from docs/protocol.md ("Version 2"), not with the codec."""
-    msg = MESSAGES[-1]
+    msg = OF_MSG
     head = struct.pack("<IH16sHQQQB", 25, 0x1234, b"A1", 300, 3000, 1, 5, 2)
     e1 = struct.pack("<H16sQIffhh", 0x5678, b"A2", 4, 31232, 640.5, -1.5, -8025, -8175)
     e2 = struct.pack("<H16sQIffhh", 0x9ABC, b"9ABC", 6, 0xFFFFFFFF, 700.25, float("nan"), -9000, -9550)
@@ -294,15 +303,15 @@ def test_overheard_final_fields_sit_where_the_document_says():
 
 
 def test_version_1_frames_are_unchanged_and_unknown_versions_are_skipped():
-    assert [f[1] for f in FRAMES] == [1] * 23 + [2] * 3  # the version-1 messages keep byte 1
-    body = bytearray(encode_frame(0x86, MESSAGES[-1].payload(), 3))
+    assert [f[1] for f in FRAMES] == [1] * 23 + [2] * 8  # the version-1 messages keep byte 1
+    body = bytearray(encode_frame(0x86, OF_MSG.payload(), 3))
     dec = FrameDecoder()
     assert dec.feed(bytes(body) + FRAMES[0]) == [(0x01, MESSAGES[0].payload())]
     assert dec.stats.bad_version == 1
 
 
 def test_overheard_final_rejects_bad_entries():
-    good = MESSAGES[-1].payload()
+    good = OF_MSG.payload()
     with pytest.raises(ProtocolError, match="payload"):
         P.decode_message(0x86, good[:-1])
     no_rx = bytearray(good)

@@ -86,6 +86,7 @@ class SimFirmware:
         self.reboot_at: float | None = None
         self.identify_until = float("-inf")
         self.identify_count = 0
+        self.position_mm: tuple[int, int, int] | None = None  # flash
         self.bench = False  # plugged in at the bench (a radio-only device on a USB port for now)
         self.powered = True
 
@@ -219,6 +220,13 @@ class SimFirmware:
         if isinstance(msg, P.SetMonitor):
             self.monitor = msg.level
             return ok
+        if isinstance(msg, P.WritePosition):
+            self.position_mm = (msg.x_mm, msg.y_mm, msg.z_mm)
+            return ok
+        if isinstance(msg, P.ReadPosition):
+            if self.position_mm is None:
+                return P.Position(token, P.Status.NOT_FOUND, 0, 0, 0)
+            return P.Position(token, P.Status.OK, *self.position_mm)
         if isinstance(msg, P.Identify):
             self.identify_until = now + msg.seconds
             self.identify_count += 1

@@ -25,10 +25,16 @@ from app.errors import InputError, ProtocolError
 from app.link import protocol as P
 from app.link.sim.aura import Network
 from app.link.sim.ptyport import PtyPort
+from app.link.sim.relaying import RelayAir
 
 log = logging.getLogger(__name__)
 
 LASER_SIGMA_M = 0.0015
+
+
+def vars_of(record) -> dict:
+    """A calibration record as a dict (for ``truth``)."""
+    return {k: getattr(record, k) for k in record.__dataclass_fields__}
 
 
 class Simulator:
@@ -61,6 +67,7 @@ class Simulator:
                 fw.buffer_limit = int(buffer_events)
         self.ports: dict[str, PtyPort] = {}
         self.rng = random.Random(site.seed ^ 0xC0FFEE)
+        self.relay = RelayAir(self.network, random.Random(site.seed ^ 0xAE41A))
         self._requests: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -181,6 +188,7 @@ class Simulator:
         net = self.network
         net.reboot_due(now)
         net.advance(now)
+        self.relay.service(now)
         for dev_id, port in self.ports.items():
             for msg_type, payload in port.service(now):
                 fw = port.fw
@@ -190,6 +198,9 @@ class Simulator:
                     msg = P.decode_message(msg_type, payload)
                 except ProtocolError as exc:
                     log.debug("%s: bad command: %s", dev_id, exc)
+                    continue
+                if isinstance(msg, P.Relay):
+                    self.relay.submit(port, fw, msg, now)
                     continue
                 reply = fw.handle(msg, now)
                 if reply is not None:
@@ -286,6 +297,8 @@ class Simulator:
             d["label"] = fw.label
             d["antenna_delay"] = list(fw.antenna_delay)
             d["monitor"] = int(fw.monitor)
+            d["stored_position_mm"] = list(fw.position_mm) if fw.position_mm else None
+            d["stored_calibration"] = [vars_of(c) for c in fw.calibration.values()]
             d["identify_count"] = fw.identify_count
             d["identifying"] = fw.identifying(now)
         doc["bias"] = {k: getattr(net.radio.bias, k) for k in ("a1", "a2", "a3", "a4")}
@@ -430,6 +443,24 @@ class Simulator:
             fw.online = False
             fw.reboot_at = None
         return {"powered": fw.powered}
+
+    def _cmd_relay(self, r: dict) -> dict:
+        """Relayed commands: ``loss`` per direction (0 ... 1), ``latency_s`` one way, ``deaf``
+        (ids of devices that never receive one); returns the counts so far."""
+        relay = self.relay
+        if "loss" in r:
+            loss = r["loss"]
+            if not isinstance(loss, (int, float)) or not 0 <= loss <= 1:
+                raise InputError("loss: expected 0 ... 1")
+            relay.loss = float(loss)
+        if "latency_s" in r:
+            lat = r["latency_s"]
+            if not isinstance(lat, (int, float)) or not 0 <= lat <= 10:
+                raise InputError("latency_s: expected 0 ... 10 s")
+            relay.latency_s = float(lat)
+        if "deaf" in r:
+            relay.deaf = {self._fw({"id": d}).spec.id for d in r["deaf"]}
+        return relay.stats()
 
     def _cmd_reboot(self, r: dict) -> dict:
         fw = self._fw(r)
