@@ -100,3 +100,11 @@ def test_the_nlos_links_are_the_outliers(run):
     declared = {frozenset((n.a, n.b)) for n in run["site"].nlos}
     assert declared <= found
     assert len(found) <= len(declared) + 1  # at most one false rejection
+
+
+def test_positions_and_calibrations_are_written_over_the_air(run):
+    site = run["site"]
+    rows = {r["device"]: r for r in _rows(run["out"] / "over_air.csv")}
+    assert set(rows) == {d.id for d in site.devices if not d.usb}
+    assert all(r["ok"] == "1" and "read back equal" in r["message"] for r in rows.values()), rows
+    assert "11 of 11 device(s) hold their position and calibration" in run["proc"].stderr

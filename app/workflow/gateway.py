@@ -131,6 +131,7 @@ class GatewayRun(_Run):
         self.cfg_key = s.devices[0].uwb_config
         self.ranging = {d.id: d for d in s.devices if d.ranges}
         self.on_port = {i.id: i.port for i in idents}
+        self.addr = {i.id: i.info.short_addr for i in all_ids}
         sid = self.store.begin_session(kind="commission", site=site.name,
                                        meta={"devices": {d.id: d.eui64 for d in s.devices},
                                              "gateway": [g.id for g in gateways],
@@ -236,6 +237,46 @@ class GatewayRun(_Run):
         for c in s.calibrations.values():
             self.say(-1, f"{c.id:<6} hw delay {c.delay_ns:+.3f} +- {c.std_ns:.3f} ns ({c.source})")
         self.say(0.37, f"device calibration stored in the database ({n} records)")
+
+    def solve_and_export(self, renderer) -> None:
+        super().solve_and_export(renderer)
+        self.write_over_air()
+
+    def write_over_air(self) -> None:
+        """Every radio-only device gets its position (anchors) and calibration record through
+        the gateway, read back and compared; one line per device, failures named."""
+        from app.workflow.ota import Target, write_devices
+
+        res, s = self.report.result, self.session
+        pos = {d: tuple(float(v) for v in res.positions_m[k]) for k, d in enumerate(res.ids)
+               if res.roles[k] == "anchor"}
+        targets = []
+        for d in s.devices:
+            if d.id in self.on_port or not d.ranges or d.id not in self.addr:
+                continue
+            cal = s.calibrations.get(d.id)
+            rec = (dc.device_record(cal, self.config.channel, self.config.prf_mhz, self.shape)
+                   if cal is not None and cal.delay_ns is not None else None)
+            targets.append(Target(d.id, self.addr[d.id], pos.get(d.id), rec))
+        gw = self.gateways[0]
+        reader = next(r for r in self.station.recorder.readers if r.name == self.on_port[gw])
+        self.say(0.97, f"writing positions and calibrations over the air through {gw} into "
+                 f"{len(targets)} device(s)")
+        results = write_devices(reader, targets, gateway=gw, say=lambda w: self.say(-1, w.text()))
+        self.report.over_air = results
+        failed = [w for w in results if not w.ok]
+        for w in failed:
+            self.report.warnings.append(f"over the air: {w.message}; write it again when the device "
+                                        "is reachable (or plug it in)")
+        path = self.out / "over_air.csv"
+        from app.core.tables import write_csv
+
+        write_csv(path, ["device", "ok", "rounds", "retries", "message"],
+                  ([w.id, int(w.ok), w.rounds, w.retries, w.message] for w in results))
+        self.report.files["over_air"] = path
+        self.say(0.99, f"over the air: {len(results) - len(failed)} of {len(results)} device(s) "
+                 "hold their position and calibration (read back equal)"
+                 + (f"; FAILED: {', '.join(w.id for w in failed)}" if failed else ""))
 
     def clocks(self, ex) -> None:
         super().clocks(with_relayed(ex))
