@@ -59,6 +59,7 @@ class Network:
         self.radio = RadioModel(site.uwb, site.range_noise_m)
         self.devices = [SimFirmware(d, site.uwb) for d in site.devices]
         self.by_id = {fw.spec.id: fw for fw in self.devices}
+        self._addr_index = {fw.spec.short_addr: k for k, fw in enumerate(self.devices)}
         n = len(self.devices)
         self.clocks = []
         for i, fw in enumerate(self.devices):
@@ -215,7 +216,7 @@ class Network:
             start = ini.poll_cursor % len(live)
             chosen = [live[(start + m) % len(live)] for m in range(k)]
             ini.poll_cursor = start + k
-        addr_index = {d.short_addr: d.index for d in devs}
+        addr_index = self._addr_index
         resp_idx = [addr_index[a] for a in chosen if a in addr_index]
         audience = [j for j in range(len(devs)) if j != i and self._hears(ini, devs[j])]
         # Devices in monitor mode with a host to report to: Finals always, Hellos and
@@ -289,8 +290,13 @@ class Network:
             tof = 0.5 * (r_a - reply_delay * f_ab)  # eq. 7 (eq. 1 when the factor is unknown)
             ini.exchanges += 1
             bud = resp_rx[r][1]
-            diag = self._diag(bud, ini)
-            entries.append((r, tof, reply_delay, ppm, diag))
+            if ini.has_port:  # the registers only matter for a report to a host
+                diag = self._diag(bud, ini)
+                q, f = diag.rssi_dbm, diag.fp_dbm
+            else:
+                diag = None
+                q, f = self.radio.levels(bud.rssi_dbm, bud.fp_dbm, self.rng)
+            entries.append((r, tof, reply_delay, ppm, q, f))
             ts = (int(poll_tx) % WRAP_40, None, None, int(resp_rx[r][0]) % WRAP_40, int(final_stamp) % WRAP_40, None)
             rf = devs[r]
             ini.emit(lambda seq, ts=ts, rf=rf, tof=tof, ppm=ppm, diag=diag: P.Exchange(
@@ -312,7 +318,8 @@ class Network:
             rf.peer_ppm[ini.short_addr] = ppm_now
             rf.exchanges += 1
             self.stats.exchanges += 1
-            diag = self._diag(bud, rf)
+            # the registers only matter for a report to a host (the event is built only then)
+            diag = self._diag(bud, rf) if rf.has_port else None
             ts = tuple(int(v) % WRAP_40 for v in (poll_tx, p_rx, stamp, resp_rx[r][0], final_stamp, f_rx))
             rf.emit(lambda seq, rf=rf, ts=ts, tof=tof, ppm=ppm_now, diag=diag: P.Exchange(
                 seq, P.Side.RESPONDER, ini.short_addr, rf.short_addr, rf.label_of(ini.short_addr), rf.label,
@@ -320,8 +327,8 @@ class Network:
         if monitors:
             # The version-2 Final: per responder its Response RX time, the reply delay and clock
             # factor it sent, the eq. 7 ToF and the initiator's RX level of the Response.
-            air = tuple((devs[r].short_addr, int(resp_rx[r][0]) % WRAP_40, rd, tof, ppm, dg.rssi_dbm, dg.fp_dbm)
-                        for r, tof, rd, ppm, dg in entries)
+            air = tuple((devs[r].short_addr, int(resp_rx[r][0]) % WRAP_40, rd, tof, ppm, q, f)
+                        for r, tof, rd, ppm, q, f in entries)
             ptx, ftx = int(poll_tx) % WRAP_40, int(final_stamp) % WRAP_40
             for j in monitors:
                 got = self._receive(i, j, t_fin, _SYM_FACTOR)

@@ -131,6 +131,12 @@ class RadioModel:
         return LinkBudget(distance_m, path, rssi, rssi - fp_gap, self.bias_m(rssi), self.sigma_m(rssi),
                           min(1.0, p))
 
+    def levels(self, rssi_dbm: float, fp_dbm: float, rng: random.Random) -> tuple[float, float]:
+        """The levels a device reports (0.01 dB steps, the jitter of :meth:`diagnostics`),
+        without the registers: what a device without a host puts in its Final."""
+        j = rng.gauss(0.0, RSSI_JITTER_DB)
+        return round(rssi_dbm + j, 2), round(fp_dbm + j, 2)
+
     def diagnostics(self, rssi_dbm: float, fp_dbm: float, rng: random.Random
                     ) -> tuple[float, float, int, int, int, int, int, int]:
         """Registers that reproduce the levels through the manual's formulas.
