@@ -49,11 +49,12 @@ def _record(site, tmp, seconds_sim: float, speed: float = SPEED):
         rec.open()
         try:
             record_for(rec, seconds_sim / speed)
+            # counted while the host still reads (after it stops, the device keeps buffering)
+            stats = sim.call({"cmd": "stats"})
         finally:
             rec.close()
             spool.finish()
         truth = sim.call({"cmd": "truth"})["site"]
-        stats = sim.call({"cmd": "stats"})
     with (tmp / "exchanges.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     return rows, truth, stats, rec
@@ -135,8 +136,8 @@ def test_rows_keep_the_best_report_of_each_exchange(recorded):
 def test_the_gateway_writes_within_a_usb_cdc_link(recorded):
     _site, _rows, _truth, stats, _rec = recorded
     gw = stats["devices"]["GW"]
-    # never dropped for want of link capacity (what the host closed its port on is not counted)
-    assert gw["dropped"]["overflow"] == 0
+    # never dropped for want of link capacity while the host was recording
+    assert gw["dropped"]["total"] == 0, gw["dropped"]
     assert gw["port"]["written_bytes"] <= USB_CDC_BYTES_PER_S * stats["sim_time_s"]
     # and it carried the whole network's ranging: about one Final per slot
     assert gw["generated"] > 0.5 * stats["network"]["slots"]
