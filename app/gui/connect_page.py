@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from PySide6.QtCore import QTimer
 from PySide6.QtGui import QColor
 from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QLineEdit,
                                QPushButton, QTableWidget, QTableWidgetItem)
@@ -10,6 +11,7 @@ from app.core.flow import PageId
 from app.errors import InputError
 from app.gui.widgets import FlowPage
 from app.link.discovery import candidate_ports
+from app.link.portwatch import PortWatcher
 
 COLUMNS = ("id", "role", "EUI-64", "board", "firmware", "UWB configuration", "port", "link",
            "calibration database")
@@ -33,9 +35,17 @@ class ConnectPage(FlowPage):
         self.typed.setPlaceholderText("port path or URL, e.g. /dev/ttyACM0 or socket://host:port")
         self.connect_button = QPushButton("Connect")
         self.connect_button.clicked.connect(self.connect_devices)
+        self.rescan_button = QPushButton("Rescan")
+        self.rescan_button.clicked.connect(self._watch)
         if not ctx.simulated:
             row.addWidget(self.typed, 1)
+            row.addWidget(self.rescan_button)
         row.addWidget(self.connect_button)
+        # Hot-plug: new ports appear within a poll; a port that failed is tried again.
+        self.watcher = PortWatcher()
+        self._watch_timer = QTimer(self)
+        self._watch_timer.setInterval(500)
+        self._watch_timer.timeout.connect(self._watch)
         self.body.addLayout(row)
         self.table = QTableWidget(0, len(COLUMNS))
         self.table.setHorizontalHeaderLabels(COLUMNS)
@@ -63,6 +73,22 @@ class ConnectPage(FlowPage):
                 self.ctx.start_simulator()
         else:
             self._scan()
+            self._watch_timer.start()
+
+    def cleanupPage(self) -> None:
+        self._watch_timer.stop()
+        super().cleanupPage()
+
+    def _watch(self) -> None:
+        """One hot-plug poll: show new ports; connect new and retry failed ones once the
+        technician has pressed Connect."""
+        from app.workflow.hotplug import watch_step
+
+        text, due = watch_step(self.watcher, self.ctx)
+        self.candidates = self.watcher.paths
+        self.ports_label.setText(text)
+        if due and self._asked:
+            self.ctx.connect_ports(due)
 
     def _scan(self) -> None:
         try:
