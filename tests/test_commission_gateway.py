@@ -108,3 +108,18 @@ def test_positions_and_calibrations_are_written_over_the_air(run):
     assert set(rows) == {d.id for d in site.devices if not d.usb}
     assert all(r["ok"] == "1" and "read back equal" in r["message"] for r in rows.values()), rows
     assert "11 of 11 device(s) hold their position and calibration" in run["proc"].stderr
+
+
+def test_a_gateway_that_hears_nobody_is_one_clear_line(tmp_path):
+    doc = json.loads(SITE.read_text())
+    for d in doc["devices"]:
+        if d["id"] == "GW":
+            d["position"] = [400.0, 12.0, 2.0]  # in the car park, far out of radio range
+    site = tmp_path / "far.json"
+    site.write_text(json.dumps(doc))
+    proc = run_uwbc("commission", "--simulate", site, "--survey", SURVEY, "-o", tmp_path / "out",
+                    "--db", tmp_path / "db.sqlite", *FAST, timeout=200)
+    assert proc.returncode == 3, proc.stderr[-2000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "GW hears no ranging device" in last and "radio range" in last
+    assert "Traceback" not in proc.stderr

@@ -34,6 +34,9 @@ from app.workflow.station import Station, identify, remember_devices, statuses
 
 log = logging.getLogger(__name__)
 
+#: The gateway must relay a range within this long of the first pair switched on [device s].
+HEAR_WITHIN_S = 6.0
+
 
 def with_relayed(ex: Exchanges) -> Exchanges:
     """The exchanges with every clock-corrected SS-TWR range (eq. 7: the initiator's own or a
@@ -207,6 +210,8 @@ class GatewayRun(_Run):
                      f"{a}, only these two switched on")
             self.set_ranging({a, b})
             self.sim.place_pair(a, b, distance)
+            if k == 0:
+                self._check_gateway_hears(a, b)
             since = time.monotonic() + self.data.settle_s
             true_m = self.sim.laser(a, b)
             done = st.run_until(lambda: dc.pair_count(with_relayed(self.data.snapshot()), a, b, since,
@@ -277,6 +282,22 @@ class GatewayRun(_Run):
         self.say(0.99, f"over the air: {len(results) - len(failed)} of {len(results)} device(s) "
                  "hold their position and calibration (read back equal)"
                  + (f"; FAILED: {', '.join(w.id for w in failed)}" if failed else ""))
+
+    def relayed(self) -> int:
+        """Ranges the gateways relayed so far."""
+        st = self.station.recorder.state
+        return sum(st[self.on_port[g]].overheard for g in self.gateways)
+
+    def _check_gateway_hears(self, a: str, b: str, device_s: float = HEAR_WITHIN_S) -> None:
+        """One clear message, early, when the gateway hears nobody."""
+        n0 = self.relayed()
+        heard = self.station.run_until(lambda: self.relayed() > n0, device_s / self.opts.speed, self.stop)
+        if not heard:
+            gw = ", ".join(self.gateways)
+            raise LinkError(f"{gw} hears no ranging device: nothing relayed over the air in "
+                            f"{device_s:g} s with {a} and {b} switched on; put the gateway within "
+                            f"radio range of the anchors (and check it uses the site's UWB "
+                            f"configuration {self.cfg_key}), then start again")
 
     def clocks(self, ex) -> None:
         super().clocks(with_relayed(ex))
