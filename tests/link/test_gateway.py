@@ -46,7 +46,10 @@ def _record(site, tmp, seconds_sim: float, speed: float = SPEED):
         paths = sim.port_paths()
         spool = CsvSpool(tmp / "exchanges.csv")
         rec = Recorder(list(paths.values()), None, sink=spool)
-        rec.open()
+        infos = rec.open()
+        for r in rec.readers:  # the gateway reports the Finals only: all a range needs
+            if infos[r.name].role == P.Role.LISTENER:
+                DeviceClient(r).set_monitor(P.Monitor.FINALS)
         try:
             record_for(rec, seconds_sim / speed)
             # counted while the host still reads (after it stops, the device keeps buffering)

@@ -131,7 +131,7 @@ def test_the_outage_is_reported(recorded):
 
 def test_device_clock_places_events_by_their_sequence():
     """Heartbeats every second (uptime, seq): 11 sequence numbers per second here."""
-    clock = DeviceClock()
+    clock = DeviceClock(1.0)
     t0 = 1000.0
     hb = lambda seq, up_s: P.Heartbeat(seq, int(up_s * 1000), 0, 0, 0, True)  # noqa: E731
     assert clock.see(hb(0, 5.0), t0 + 5.02) == pytest.approx(t0 + 5.02)
@@ -143,3 +143,22 @@ def test_device_clock_places_events_by_their_sequence():
     # a reboot starts over: receive time until heartbeats are seen again
     clock.see(msg, t0 + 30)
     assert clock.see(e, t0 + 31) == t0 + 31
+
+
+def test_device_clock_estimates_a_simulation_speed():
+    """A device whose clock runs twice as fast as the host's (a simulation at speed 2)."""
+    clock = DeviceClock()
+    t0 = 50.0
+    diag = P.RxDiag(-80, -81, 1, 1, 1, 1, 100, 1, 25.0)
+    seq = 0
+    for k in range(8):  # heartbeats every device second = 0.5 host s, 10 events between
+        late = 0.004 + 0.003 * (k % 3)
+        clock.see(P.Heartbeat(seq, 1000 * k + 3000, 0, 0, 0, True), t0 + 0.5 * k + late)
+        seq += 11
+    assert clock.rate == pytest.approx(2.0, rel=0.01)
+    # 4 events after the last heartbeat (device 4/11 s = host 2/11 s), received 30 s late
+    e = P.HeardHello(seq - 11 + 4, 1, "A1", 0, 0, (), diag)
+    assert clock.see(e, t0 + 33.0) == pytest.approx(t0 + 3.5 + 2 / 11, abs=0.01)
+    # a heartbeat that waited in a full buffer changes nothing
+    clock.see(P.Heartbeat(seq, 1000 * 8 + 3000, 5000, 0, 0, True), t0 + 30.0)
+    assert clock.rate == pytest.approx(2.0, rel=0.01)
