@@ -58,8 +58,9 @@ class LinkWorker(QObject):
     stopped = Signal(str)              # port
 
     def __init__(self, port: str, store, session_id: int | None,
-                 record_roles=("anchor", "tag")) -> None:
+                 record_roles=("anchor", "tag"), device_rate: float = 1.0) -> None:
         super().__init__()
+        self.device_rate = device_rate  # device seconds per host second (a simulation's speed)
         self.port = port
         self.store = store
         self.session_id = session_id
@@ -74,7 +75,8 @@ class LinkWorker(QObject):
 
     @Slot()
     def start(self) -> None:
-        rec = Recorder([self.port], None, sink=self._rows.append, window_s=0.0)
+        rec = Recorder([self.port], None, sink=self._rows.append, window_s=0.0,
+                       device_rate=self.device_rate)
         try:
             rec.open(identify=False)
             info = client(rec.readers[0]).get_info()
@@ -178,6 +180,8 @@ class LinkHub(QObject):
         self._workers: dict[str, LinkWorker] = {}
         self._requests: dict[str, _Requests] = {}
         self._by_device: dict[str, str] = {}
+        #: Device seconds per host second: the simulation's speed (1 for real devices).
+        self.device_rate = 1.0
 
     def open(self, ports, store, session_id) -> None:
         """Start a worker for every port (identification first, then recording)."""
@@ -186,7 +190,7 @@ class LinkHub(QObject):
                 continue
             thread = QThread(self)
             thread.setObjectName(f"link {port}")
-            worker = LinkWorker(port, store, session_id)
+            worker = LinkWorker(port, store, session_id, device_rate=self.device_rate)
             worker.moveToThread(thread)
             req = _Requests()
             req.ranging.connect(worker.set_ranging)

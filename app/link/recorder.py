@@ -146,15 +146,16 @@ class Recorder:
     link_factory : builds each port's Link.
     progress : called with a :class:`Progress` about once a second.
     should_stop : polled; True ends the recording early.
-    device_rate : device seconds per host second (a simulation's speed) for the
-        ``measured_s`` of each row (app/link/devtime.py); None: estimated from the heartbeats.
+    device_rate : device seconds per host second for the ``measured_s`` of each row
+        (app/link/devtime.py): 1 for real devices, a simulation's speed; None: estimated
+        from the heartbeats.
     """
 
     def __init__(self, ports: list[str], journal=None, *, link_factory=SerialLink,
                  queue_size: int = 50_000, progress: Callable[[Progress], None] | None = None,
                  should_stop: Callable[[], bool] | None = None, clock=time.monotonic,
                  batch: int = 2000, sink: Callable[[dict], None] | None = None,
-                 window_s: float = 30.0, device_rate: float | None = None) -> None:
+                 window_s: float = 30.0, device_rate: float | None = 1.0) -> None:
         if not ports:
             raise ValueError("no port to record from")
         self.ports = list(dict.fromkeys(ports))

@@ -117,13 +117,14 @@ class Station:
     journal : the session's JournalWriter (or None: nothing journaled).
     collector : receives every exchange.
     on_link : called with (device id, connected) when a link is lost or comes back.
-    device_rate : device seconds per host second (a simulation's speed; None: estimated
-        from the heartbeats): the collector places each exchange when its device measured it.
+    device_rate : device seconds per host second (1 for real devices, a simulation's speed;
+        None: estimated from the heartbeats): the collector places each exchange when its
+        device measured it.
     """
 
     def __init__(self, ports: Mapping[str, str], journal, collector: Collector, *,
                  on_link: Callable[[str, bool], None] | None = None,
-                 link_factory=SerialLink, device_rate: float | None = None) -> None:
+                 link_factory=SerialLink, device_rate: float | None = 1.0) -> None:
         self.ports = dict(ports)
         self._by_port = {p: d for d, p in self.ports.items()}
         self.collector = collector
