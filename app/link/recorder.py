@@ -18,23 +18,24 @@ import logging
 import math
 import queue
 import time
-from collections import deque
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Iterable
+from typing import Callable
 
-from app.core.exchange import EXCHANGE_FIELD_NAMES, TIMESTAMP_FIELDS
 from app.errors import LinkError
 from app.link import protocol as P
 from app.link.device import DeviceClient
+from app.link.devtime import DeviceClock
+from app.link.otarows import overheard_rows
+from app.link.rowsink import (CSV_COLUMNS, CsvSpool, Deduper, complete, csv_cells,  # noqa: F401
+                              dedupe_exchanges, exchange_key, report_rank)
 from app.link.reader import LinkState, PortReader, Received
 from app.link.transport import SerialLink
 
 log = logging.getLogger(__name__)
 
-#: Columns of the exchanges CSV written by ``uwbc record``.
-CSV_COLUMNS: tuple[str, ...] = EXCHANGE_FIELD_NAMES + ("side", "slot", "reported_ppm")
 
 _KINDS = {P.HeardHello: "hello", P.HeardResponse: "response", P.HeardFinal: "final",
+          P.OverheardFinal: "overheard_final",
           P.Heartbeat: "heartbeat", P.Boot: "boot"}
 
 
@@ -79,6 +80,10 @@ class PortState:
     exchanges: int = 0
     connected: bool = True
     disconnects: int = 0
+    overheard: int = 0  # exchange rows relayed over the air (overheard Finals)
+    clock: DeviceClock = field(default_factory=DeviceClock)
+    #: Events the device still had buffered at its last heartbeat received (its backlog).
+    backlog: int | None = None
 
     @property
     def device_id(self) -> str:
@@ -110,6 +115,7 @@ def exchange_row(msg: P.Exchange, time_s: float, reporter: str) -> dict:
         "temperature_c": d.temperature_c, "reporter": reporter, "seq": msg.seq,
         "side": msg.side.name.lower(), "slot": msg.slot,
         "reported_ppm": msg.clock_ppm if math.isfinite(msg.clock_ppm) else None,
+        "over_air": 0, "reply_delay_ticks": None,
     }
 
 
@@ -129,105 +135,6 @@ def event_row(msg: P.Message, time_s: float, reporter: str) -> dict:
             "seq": getattr(msg, "seq", None), "time_s": time_s, "payload": payload}
 
 
-def exchange_key(row: dict) -> tuple:
-    """What identifies one exchange across its two reports."""
-    return (row["initiator"], row["responder"], row["slot"], row["poll_tx"])
-
-
-class Deduper:
-    """One row per exchange with bounded memory, rows passed on to ``sink`` as decided.
-
-    A responder's report is passed on at once. An initiator's report waits up to
-    ``window_s`` for the responder's report of the same exchange (which replaces it) and is
-    passed on alone after that. Keys decided in the last ``window_s`` are remembered so a
-    second report is not passed on again.
-    """
-
-    def __init__(self, sink: Callable[[dict], None], window_s: float = 30.0) -> None:
-        self.sink = sink
-        self.window_s = window_s
-        self.pending: dict[tuple, dict] = {}
-        self._pending_order: deque = deque()  # (arrival time, key), oldest first
-        self.done: set = set()
-        self._done_order: deque = deque()
-        self.count = 0
-        self.duplicates = 0
-
-    def add(self, row: dict, now: float) -> None:
-        key = exchange_key(row)
-        if key in self.done:
-            self.duplicates += 1
-        elif row.get("side") == "responder":
-            self.pending.pop(key, None)
-            self._emit(key, row, now)
-        elif key in self.pending:
-            self.duplicates += 1
-        else:
-            self.pending[key] = row
-            self._pending_order.append((now, key))
-        self.expire(now)
-
-    def _emit(self, key: tuple, row: dict, now: float) -> None:
-        self.done.add(key)
-        self._done_order.append((now, key))
-        self.count += 1
-        self.sink(row)
-
-    def expire(self, now: float) -> None:
-        """Pass on initiator reports that waited long enough; forget old keys."""
-        limit = now - self.window_s
-        order = self._pending_order
-        while order and order[0][0] <= limit:
-            _, key = order.popleft()
-            row = self.pending.pop(key, None)
-            if row is not None:  # not replaced by the responder's report meanwhile
-                self._emit(key, row, now)
-        order = self._done_order
-        while order and order[0][0] <= limit:
-            self.done.discard(order.popleft()[1])
-
-    def flush(self) -> None:
-        """Pass on everything still waiting (end of the recording)."""
-        for key, row in list(self.pending.items()):
-            self._emit(key, row, 0.0)
-        self.pending.clear()
-        self._pending_order.clear()
-
-    @property
-    def exchanges(self) -> int:
-        return self.count + len(self.pending)
-
-
-def dedupe_exchanges(rows: Iterable[dict]) -> list[dict]:
-    """One row per exchange, the responder's report preferred; first-arrival order."""
-    best: dict[tuple, dict] = {}
-    for row in rows:
-        key = exchange_key(row)
-        have = best.get(key)
-        if have is None or (have.get("side") != "responder" and row.get("side") == "responder"):
-            best[key] = row
-    return list(best.values())
-
-
-_DIGITS = {name: (6 if name in ("time_s", "range_m", "reported_ppm") else 2) for name in CSV_COLUMNS}
-_FORMATS = tuple((name, f"{{:.{_DIGITS[name]}f}}") for name in CSV_COLUMNS)
-
-
-def csv_cells(row: dict) -> list[str]:
-    """The CSV cells of a row in CSV_COLUMNS order (empty where unknown)."""
-    out = []
-    get = row.get
-    for name, fmt in _FORMATS:
-        v = get(name)
-        if v is None:
-            out.append("")
-        elif type(v) is float:
-            out.append(fmt.format(v) if v == v and v not in (math.inf, -math.inf) else "")
-        else:
-            out.append(str(v))
-    return out
-
-
 class Recorder:
     """Records from several ports into a journal.
 
@@ -239,20 +146,23 @@ class Recorder:
     link_factory : builds each port's Link.
     progress : called with a :class:`Progress` about once a second.
     should_stop : polled; True ends the recording early.
+    device_rate : device seconds per host second for the ``measured_s`` of each row
+        (app/link/devtime.py): 1 for real devices, a simulation's speed; None: estimated
+        from the heartbeats.
     """
 
     def __init__(self, ports: list[str], journal=None, *, link_factory=SerialLink,
                  queue_size: int = 50_000, progress: Callable[[Progress], None] | None = None,
                  should_stop: Callable[[], bool] | None = None, clock=time.monotonic,
                  batch: int = 2000, sink: Callable[[dict], None] | None = None,
-                 window_s: float = 30.0) -> None:
+                 window_s: float = 30.0, device_rate: float | None = 1.0) -> None:
         if not ports:
             raise ValueError("no port to record from")
         self.ports = list(dict.fromkeys(ports))
         self.journal = journal
         self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self.readers = [PortReader(p, self.queue, link_factory=link_factory, clock=clock) for p in self.ports]
-        self.state = {p: PortState(p) for p in self.ports}
+        self.state = {p: PortState(p, clock=DeviceClock(device_rate)) for p in self.ports}
         self.progress = progress
         self.should_stop = should_stop or (lambda: False)
         self.clock = clock
@@ -290,6 +200,7 @@ class Recorder:
                     raise
                 self.state[r.name].info = info
                 infos[r.name] = info
+            self.dedupe.local = frozenset(i.label for i in infos.values())
         return infos
 
     # --- the recording -----------------------------------------------------------------
@@ -342,12 +253,25 @@ class Recorder:
             msg = it.message
             st.loss.see(msg.seq, boot=isinstance(msg, P.Boot))
             t = it.time_s - self.t0
+            measured = st.clock.see(msg, it.time_s) - self.t0
             if isinstance(msg, P.Exchange):
                 row = exchange_row(msg, t, st.device_id)
+                row["measured_s"] = measured
                 ex_rows.append(row)
                 st.exchanges += 1
                 self.dedupe.add(row, it.time_s)
+            elif isinstance(msg, P.OverheardFinal):
+                rows = overheard_rows(msg, t, st.device_id)
+                for row in rows:
+                    row["measured_s"] = measured
+                ex_rows += rows
+                st.exchanges += len(rows)
+                st.overheard += len(rows)
+                for row in rows:
+                    self.dedupe.add(row, it.time_s)
             else:
+                if isinstance(msg, P.Heartbeat):
+                    st.backlog = msg.buffered
                 self.events += 1
                 ev_rows.append(event_row(msg, t, st.device_id))
         self.reports += len(ex_rows)
@@ -387,51 +311,7 @@ class Recorder:
             r = next(x for x in self.readers if x.name == p)
             out[p] = {"device": st.device_id, "eui64": st.info.eui64 if st.info else None,
                       "received": st.loss.received, "exchange_reports": st.exchanges,
+                      "overheard": st.overheard,
                       "lost": st.loss.lost, "boots": st.loss.boots, "disconnects": st.disconnects,
                       "bad_frames": r.decoder.stats.rejected, "bad_messages": r.stats.bad_messages}
         return out
-
-
-def complete(row: dict) -> bool:
-    """True when a row has all six timestamps."""
-    return all(row.get(k) is not None for k in TIMESTAMP_FIELDS)
-
-
-class CsvSpool:
-    """Writes exchange rows as they are decided into ``OUT.partial``, renamed at the end.
-
-    Memory stays flat however long the recording; an interrupted recording still gets its
-    CSV (finish() is called on interrupt too), and a crash leaves the partial file.
-    """
-
-    def __init__(self, path) -> None:
-        import csv
-        from pathlib import Path
-
-        self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.partial")
-        self._fh = self.tmp.open("w", newline="", encoding="utf-8")
-        self._writer = csv.writer(self._fh, lineterminator="\n")
-        self._writer.writerow(CSV_COLUMNS)
-        self.rows = 0
-
-    def __call__(self, row: dict) -> None:
-        self._writer.writerow(csv_cells(row))
-        self.rows += 1
-
-    def finish(self) -> None:
-        """Flush, fsync and rename into place."""
-        import os
-
-        if self._fh.closed:
-            return
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self._fh.close()
-        os.replace(self.tmp, self.path)
-
-    def discard(self) -> None:
-        """Remove the partial file (nothing was recorded)."""
-        if not self._fh.closed:
-            self._fh.close()
-        self.tmp.unlink(missing_ok=True)

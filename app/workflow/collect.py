@@ -5,7 +5,8 @@ topology need: one row per exchange (the responder's report, which has all six t
 its DS-TWR range (paper eq. 2), the responder's clock rate relative to the initiator's
 (eq. 5), the RX level, the host time it arrived and, for exchanges with the tag, the tag
 stop it was recorded at. Exchanges whose responder is not on USB are kept from the
-initiator's report (its clock-corrected SS-TWR range, eq. 7), since no other report exists.
+initiator's report (its clock-corrected SS-TWR range, eq. 7), its own or relayed over the air
+by a gateway (an overheard Final), since no other report exists.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ class Exchanges:
     """A snapshot of collected exchanges (read-only arrays, all shape (n,)).
 
     ids : device ids; a, b : int indices into ``ids`` of initiator and responder.
-    time_s : host receive time [s, monotonic clock]. range_m : DS-TWR range (eq. 2), or the
+    time_s : when the device measured it, on the host's monotonic clock [s] (the recorder's
+    ``measured_s``, from the device's heartbeats; the receive time when unknown). range_m : DS-TWR range (eq. 2), or the
     initiator's SS-TWR (eq. 7) where ``ds`` is False. rssi_dbm : RX level of the reporter.
     ppm : responder clock rate relative to the initiator's [ppm] (NaN unknown).
     stop : index into ``stops`` of the tag stop the exchange belongs to, -1 for none.
@@ -128,8 +130,11 @@ class Collector:
                 if None not in st:
                     full.append((r, st))
             elif side == "initiator" and r.get("responder") not in self.usb:
+                # The initiator's own report or one a gateway relayed (over_air): its eq. 7
+                # range. Without the responder's clock factor (the pair's first exchange) the
+                # range is eq. 1, off by c D_B ppm / 2 (metres): not kept.
                 rng = r.get("range_m")
-                if rng is not None and rng == rng:
+                if rng is not None and rng == rng and r.get("reported_ppm") is not None:
                     half.append(r)
         if not full and not half:
             return 0
@@ -158,7 +163,8 @@ class Collector:
             x, y = r["initiator"], r["responder"]
             a[k] = ids[x] if x in ids else ids.setdefault(x, len(ids))
             b[k] = ids[y] if y in ids else ids.setdefault(y, len(ids))
-            t[k] = r["time_s"]
+            m = r.get("measured_s")
+            t[k] = r["time_s"] if m is None else m
             q = r.get("rssi_dbm")
             rssi[k] = q if q is not None else np.nan
         t += t0

@@ -117,17 +117,20 @@ class Station:
     journal : the session's JournalWriter (or None: nothing journaled).
     collector : receives every exchange.
     on_link : called with (device id, connected) when a link is lost or comes back.
+    device_rate : device seconds per host second (1 for real devices, a simulation's speed;
+        None: estimated from the heartbeats): the collector places each exchange when its
+        device measured it.
     """
 
     def __init__(self, ports: Mapping[str, str], journal, collector: Collector, *,
                  on_link: Callable[[str, bool], None] | None = None,
-                 link_factory=SerialLink) -> None:
+                 link_factory=SerialLink, device_rate: float | None = 1.0) -> None:
         self.ports = dict(ports)
         self._by_port = {p: d for d, p in self.ports.items()}
         self.collector = collector
         self._rows: list[dict] = []
         self.recorder = Recorder(list(self.ports.values()), journal, link_factory=link_factory,
-                                 sink=self._rows.append, window_s=0.0)
+                                 sink=self._rows.append, window_s=0.0, device_rate=device_rate)
         self.on_link = on_link
         self._connected = {d: True for d in self.ports}
         self.started = False
@@ -193,6 +196,16 @@ class Station:
             if r.name == port:
                 return client(r)
         raise LinkError(f"{device_id}: not recorded by this station")
+
+    def backlog(self, device_id: str) -> int | None:
+        """Events the device still had to deliver at its last heartbeat (None: none seen):
+        after a replug, a gateway's buffered reports are all in once this is small again."""
+        return self.recorder.state[self.ports[device_id]].backlog
+
+    def catch_up(self, device_id: str, timeout_s: float, below: int = 50) -> bool:
+        """Pump until the device is connected and its backlog is below ``below`` events."""
+        return self.run_until(lambda: self.connected(device_id) and (self.backlog(device_id) or 0) < below,
+                              timeout_s)
 
     @property
     def lost(self) -> int:

@@ -25,13 +25,20 @@ from app.errors import InputError, ProtocolError
 from app.link import protocol as P
 from app.link.sim.aura import Network
 from app.link.sim.ptyport import PtyPort
+from app.link.sim.installer import InstallerCommands
+from app.link.sim.relaying import RelayAir
 
 log = logging.getLogger(__name__)
 
 LASER_SIGMA_M = 0.0015
 
 
-class Simulator:
+def vars_of(record) -> dict:
+    """A calibration record as a dict (for ``truth``)."""
+    return {k: getattr(record, k) for k in record.__dataclass_fields__}
+
+
+class Simulator(InstallerCommands):
     """A running simulated site.
 
     Parameters
@@ -61,6 +68,7 @@ class Simulator:
                 fw.buffer_limit = int(buffer_events)
         self.ports: dict[str, PtyPort] = {}
         self.rng = random.Random(site.seed ^ 0xC0FFEE)
+        self.relay = RelayAir(self.network, random.Random(site.seed ^ 0xAE41A))
         self._requests: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -181,6 +189,7 @@ class Simulator:
         net = self.network
         net.reboot_due(now)
         net.advance(now)
+        self.relay.service(now)
         for dev_id, port in self.ports.items():
             for msg_type, payload in port.service(now):
                 fw = port.fw
@@ -190,6 +199,9 @@ class Simulator:
                     msg = P.decode_message(msg_type, payload)
                 except ProtocolError as exc:
                     log.debug("%s: bad command: %s", dev_id, exc)
+                    continue
+                if isinstance(msg, P.Relay):
+                    self.relay.submit(port, fw, msg, now)
                     continue
                 reply = fw.handle(msg, now)
                 if reply is not None:
@@ -262,6 +274,9 @@ class Simulator:
         handler = getattr(self, f"_cmd_{request['cmd']}", None)
         if handler is None:
             return {"ok": False, "error": f"unknown command {request['cmd']!r}"}
+        # The network catches up first, so what the request changes (a device moved, a cable
+        # pulled) takes effect now, not back at the loop's last step.
+        self.network.advance(self.sim_time())
         try:
             return {"ok": True, **(handler(request) or {})}
         except (InputError, ValueError, TypeError, KeyError) as exc:
@@ -282,6 +297,11 @@ class Simulator:
             d["short_addr"] = fw.short_addr
             d["label"] = fw.label
             d["antenna_delay"] = list(fw.antenna_delay)
+            d["monitor"] = int(fw.monitor)
+            d["stored_position_mm"] = list(fw.position_mm) if fw.position_mm else None
+            d["stored_calibration"] = [vars_of(c) for c in fw.calibration.values()]
+            d["identify_count"] = fw.identify_count
+            d["identifying"] = fw.identifying(now)
         doc["bias"] = {k: getattr(net.radio.bias, k) for k in ("a1", "a2", "a3", "a4")}
         doc["speed_of_light_m_s"] = 299_702_547.0
         return {"site": doc}
