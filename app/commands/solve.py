@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 
 import numpy as np
 
 from app.core.ranging_data import DEFAULT_TAGS_GLOB, read_ranges, read_survey
 from app.core.topology import SolveOptions, solve_topology
-from app.core.topology_io import write_result
-from app.errors import QualityError
+from app.core.acceptance import assess
+from app.core.topology_io import result_to_dict, write_json
+from app.errors import CalibrationError, InputError, QualityError
+from app.workflow.accept import summary
+
+log = logging.getLogger(__name__)
 
 
 def positive_m(text: str) -> float:
@@ -63,11 +68,22 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     data = read_ranges(args.ranges, tags=args.tags)
     survey = read_survey(args.survey) if args.survey else None
+    if survey is not None:
+        _check_magnitudes(survey, args.survey)
     opts = SolveOptions(sigma_uwb_m=args.sigma_uwb, sigma_ga_m=args.sigma_ga,
                         range_offset=args.range_offset, reject_sigma=args.reject_sigma)
     res = solve_topology(data, survey, opts)
-    write_result(args.output, res)
+    verdict = _acceptance(data, survey, opts, res) if survey is not None else None
+    doc = result_to_dict(res)
+    if verdict is not None:
+        doc["acceptance"] = verdict.to_dict()
+    write_json(args.output, doc)
     _print_summary(res, args.output)
+    if verdict is not None:
+        for note in verdict.notes:
+            print(f"acceptance: {note}")
+        if not verdict.ok:
+            raise QualityError(f"{summary(verdict)} (result written to {args.output})")
     if args.max_sigma3 is not None:
         worst = []
         for k, (d, r) in enumerate(zip(res.ids, res.roles)):
@@ -79,6 +95,31 @@ def run(args: argparse.Namespace) -> int:
             raise QualityError(f"3-sigma of {', '.join(worst)} exceeds --max-sigma3 "
                                f"{args.max_sigma3} m (result written to {args.output})")
     return 0
+
+
+def _check_magnitudes(survey, path: str) -> None:
+    """The survey check every command shares: a table in cm or mm, impossible heights."""
+    from app.workflow.survey import magnitude_problems
+
+    rows = [[d] + ["" if not np.isfinite(v) else repr(float(v)) for v in p]
+            for d, p in zip(survey.ids, survey.xyz_m)]
+    problems = magnitude_problems(rows)
+    if problems:
+        p = problems[0]
+        if survey.lines is not None:
+            p = type(p)(p.row, p.column, p.message, int(survey.lines[p.row]))
+        raise InputError(f"{path}: {p.text()}")
+
+
+def _acceptance(data, survey, opts, res):
+    """The survey judged against the ranges alone (app.core.acceptance); None when the
+    ranges alone do not determine the anchors (then only the aligned solve's checks)."""
+    try:
+        relative = solve_topology(data, None, opts)
+    except CalibrationError as exc:
+        log.warning("the survey cannot be checked against the ranges alone: %s", exc)
+        return None
+    return assess(survey, relative, res)
 
 
 def _print_summary(res, path: str) -> None:

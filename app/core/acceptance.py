@@ -126,14 +126,12 @@ def survey_units(xyz_m) -> UnitFinding | None:
     span = _span(full)
 
     def plausible(f: float) -> bool:
-        zs = z / f
-        heights = zs.size == 0 or bool(np.all((zs >= HEIGHT_RANGE_M[0]) & (zs <= HEIGHT_RANGE_M[1])))
+        """The bulk of the heights a mounting height and the span one network's."""
+        heights = z.size == 0 or 0.5 <= float(np.median(np.abs(z))) / f <= HEIGHT_RANGE_M[1]
         return heights and span / f <= MAX_SPAN_M
 
     if plausible(1.0):
-        high = z.size and np.median(np.abs(z)) > HEIGHT_RANGE_M[1]
-        if not high:
-            return None
+        return None
     fits = [(u, f) for u, f in UNITS if plausible(f)]
     if not fits:
         return None

@@ -17,6 +17,8 @@ from collections import Counter
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
+from app.core.acceptance import Acceptance
+
 #: Anchors the survey needs with x, y and z measured (paper Section III-A, step 4).
 MIN_SURVEYED_ANCHORS = 4
 #: Tag stops the topology needs (each seen by enough anchors).
@@ -148,6 +150,8 @@ class Session:
     survey: SurveyStatus | None = None
     topology: ResultStatus | None = None
     result: ResultStatus | None = None
+    #: The survey judged against the ranges (app.core.acceptance) for the newest result.
+    acceptance: Acceptance | None = None
     exported: tuple[str, ...] = ()
 
     def device(self, device_id: str) -> DeviceStatus | None:
@@ -336,6 +340,12 @@ class Flow:
         if not r.surveyed:
             return Verdict.of(["the newest solve has no survey; wait for the aligned result"], [])
         warnings = list(r.warnings)
+        a = s.acceptance
+        if a is None:
+            return Verdict.of(["the survey is being checked against the ranges"], warnings)
+        if not a.ok:
+            return Verdict.of(["the site is not commissioned: the survey contradicts the "
+                               "ranges"] + list(a.messages), warnings)
         if r.outliers:
             warnings.append(f"{r.outliers} range(s) rejected as outliers (NLOS or reflections)")
         if self.max_sigma3_m is not None and not (r.worst_sigma3_m <= self.max_sigma3_m):

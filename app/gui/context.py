@@ -21,7 +21,8 @@ from app.core.site import Site, load_site
 from app.gui.background import BackgroundRunner
 from app.gui.workers import LinkHub
 from app.workflow import ranges as rg
-from app.workflow import solver
+from app.errors import QualityError
+from app.workflow import accept, solver
 from app.workflow.collect import Collector
 from app.workflow.simsite import SimulatedSite
 from app.workflow.station import config_key, remember_devices, statuses
@@ -42,16 +43,26 @@ class SolveOutcome:
     rows: int
     dropped: int
     seconds: float
+    #: The survey judged against the ranges (aligned solves; app.core.acceptance).
+    acceptance: object = None
 
 
 def solve_task(ex, cals, shape, anchors, tags, survey, *, progress=None, should_stop=None) -> SolveOutcome:
     """Ranges from the snapshot, the solve, and (with a survey) the heatmap; off the GUI thread."""
     t0 = time.monotonic()
     data, sigma, rows, dropped = rg.solve_input(ex, cals, shape, anchors, tags)
-    res = solver.solve(data, survey, sigma_uwb_m=sigma, progress=progress, should_stop=should_stop)
+    verdict = None
+    if survey is None:
+        res = solver.solve(data, None, sigma_uwb_m=sigma, progress=progress, should_stop=should_stop)
+    else:
+        acc = accept.solve_and_accept(data, survey, sigma_uwb_m=sigma, progress=progress,
+                                      should_stop=should_stop)
+        if acc.aligned is None:
+            raise QualityError(accept.summary(acc.acceptance))
+        res, verdict = acc.aligned, acc.acceptance
     m = solver.heatmap(res) if (survey is not None and res.success) else None
     return SolveOutcome(survey is not None, data, res, m, solver.residuals(res, data), sigma, rows,
-                        dropped, time.monotonic() - t0)
+                        dropped, time.monotonic() - t0, verdict)
 
 
 class Commissioning(QObject):
@@ -222,6 +233,7 @@ class Commissioning(QObject):
                                out.map.worst_sigma3_m if out.map is not None else float("nan"))
         if out.surveyed:
             self.aligned = out
+            self.session.acceptance = out.acceptance
             self.session.result = status
         else:
             self.topology = out

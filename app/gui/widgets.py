@@ -13,6 +13,8 @@ from app.core.flow import TITLES, PageId, Verdict
 
 #: Pages re-read the session and their data this often [ms] (not once per message).
 REFRESH_MS = 200
+#: Notes shown before the list is opened.
+NOTES_SHOWN = 6
 
 
 class VerdictPanel(QLabel):
@@ -24,20 +26,36 @@ class VerdictPanel(QLabel):
         self.setWordWrap(True)
         self.setTextFormat(Qt.TextFormat.RichText)
         self.setSizePolicy(QSizePolicy.Policy.Preferred, QSizePolicy.Policy.Maximum)
+        self.setTextInteractionFlags(Qt.TextInteractionFlag.LinksAccessibleByMouse
+                                     | Qt.TextInteractionFlag.LinksAccessibleByKeyboard)
+        self.linkActivated.connect(lambda _link: self.toggle_notes())
         self._last = None
+        self._verdict: tuple | None = None
+        #: Every note shown (the technician opened the list), not only the first few.
+        self.expanded = False
+
+    def toggle_notes(self) -> None:
+        """Show every note, or only the first few again."""
+        self.expanded = not self.expanded
+        if self._verdict is not None:
+            self.show_verdict(*self._verdict)
 
     def show_verdict(self, v: Verdict, ok_text: str = "Ready: press Next.") -> None:
-        key = (v.ok, v.blockers, v.warnings, ok_text)
+        key = (v.ok, v.blockers, v.warnings, ok_text, self.expanded)
         if key == self._last:
             return
         self._last = key
+        self._verdict = (v, ok_text)
         parts = []
         for b in v.blockers:
             parts.append(f"<div style='color:#b71c1c'>&#10007; {html.escape(b, quote=False)}</div>")
-        for w in v.warnings[:6]:
+        shown = v.warnings if self.expanded else v.warnings[:NOTES_SHOWN]
+        for w in shown:
             parts.append(f"<div style='color:#8d6e00'>&#9888; {html.escape(w, quote=False)}</div>")
-        if len(v.warnings) > 6:
-            parts.append(f"<div style='color:#8d6e00'>... and {len(v.warnings) - 6} more notes</div>")
+        if len(v.warnings) > NOTES_SHOWN:
+            link = ("show fewer notes" if self.expanded
+                    else f"... and {len(v.warnings) - NOTES_SHOWN} more notes: show all")
+            parts.append(f"<div><a href='#notes'>{link}</a></div>")
         if v.ok:
             text = html.escape(ok_text, quote=False)
             parts.insert(0, f"<div style='color:#1b5e20'><b>&#10003; {text}</b></div>")

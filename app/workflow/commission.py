@@ -22,7 +22,7 @@ from app.core.flow import MIN_ANCHORS_PER_STOP, MIN_RANGES_PER_LINK, Flow, PageI
 from app.core.site import load_site
 from app.errors import InputError, LinkError, QualityError
 from app.workflow import devicecal as dc
-from app.workflow import exports, solver
+from app.workflow import accept, exports, solver
 from app.workflow import ranges as rg
 from app.workflow.collect import Collector
 from app.workflow.simsite import SimulatedSite
@@ -72,6 +72,7 @@ class CommissionReport:
     exchanges: int = 0
     lost: int = 0
     warnings: list[str] = field(default_factory=list)
+    acceptance: object = None
 
 
 def _require(verdict: Verdict, what: str) -> None:
@@ -258,24 +259,34 @@ class _Run:
         s.survey = self.check.status
         _require(self.flow.check(PageId.SURVEY, s), "survey")
         sigma = opts.sigma_uwb_m if opts.sigma_uwb_m is not None else self.sigma_one
-        res = solver.solve(self.ranges, self.check.survey, sigma_uwb_m=sigma,
-                           progress=lambda f, t: say(0.8 + 0.1 * f, f"solve: {t}"),
-                           should_stop=self.stop)
+        # acceptance gate: the survey against the ranges' own shape (app.workflow.accept)
+        acc = accept.solve_and_accept(self.ranges, self.check.survey, sigma_uwb_m=sigma,
+                                      progress=lambda f, t: say(0.8 + 0.1 * f, f"solve: {t}"),
+                                      should_stop=self.stop)
+        s.acceptance = self.report.acceptance = acc.acceptance
+        res = acc.aligned
+        for note in acc.acceptance.notes:
+            say(-1, note)
+        if res is None or (not res.success and not acc.acceptance.ok):
+            raise QualityError(accept.summary(acc.acceptance))
         if not res.success:
             raise QualityError(f"the solve did not succeed: {res.message}")
         m = solver.heatmap(res, step_m=opts.heatmap_step_m)
         s.result = solver.status(res, True, m.worst_sigma3_m)
         self.report.result, self.report.map = res, m
         self.report.warnings += list(res.warnings)
-        _require(self.flow.check(PageId.UNCERTAINTY, s), "localization uncertainty")
+        if acc.acceptance.ok:
+            _require(self.flow.check(PageId.UNCERTAINTY, s), "localization uncertainty")
         say(0.92, f"solved: sigma_UWB {res.sigma_uwb_m:.3f} m, {s.result.outliers} outlier(s), "
             f"3-sigma {_nanmin(m.sigma3_m):.3f} .. {m.worst_sigma3_m:.3f} m over "
             f"{100 * m.covered:.0f} % of the floor")
         files = exports.write_all(self.out, res, m, data=self.ranges, renderer=renderer,
                                   pairs=self.report.pairs, delays=self.report.delays,
-                                  calibrations=s.calibrations)
-        exports.save_to_store(self.store, self.site, res, self.check, s.devices,
-                              self.report.session_id)
+                                  calibrations=s.calibrations,
+                                  extra={"acceptance": acc.acceptance.to_dict()})
+        if acc.acceptance.ok:  # a rejected survey is not the site's commissioning
+            exports.save_to_store(self.store, self.site, res, self.check, s.devices,
+                                  self.report.session_id)
         self.report.files = files
         s.exported = tuple(str(p) for p in files.values())
         say(1.0, f"{len(files)} files written to {self.out}")
@@ -346,6 +357,7 @@ def commission(site_path, survey_path, out_dir, store, options: CommissionOption
     finally:
         run.close()
     report = run.report
+    accept.require(report.acceptance, f"results written to {out}")
     worst = report.map.worst_sigma3_m
     if opts.max_sigma3_m is not None and not (worst <= opts.max_sigma3_m):
         raise QualityError(f"the worst covered 3-sigma error is {worst:.3f} m, above --max-sigma3 "

@@ -50,8 +50,10 @@ def write_pairs_csv(path: Path, pairs: Sequence, delays) -> None:
 
 def write_all(out: Path, result, m: solver.Map, *, data=None, renderer=None, pairs=(),
               delays=None, calibrations: Mapping[str, DeviceCal] | None = None,
-              which: Sequence[str] | None = None) -> dict[str, Path]:
-    """Write the commissioning's files into ``out``; returns {kind: path} of those written."""
+              which: Sequence[str] | None = None, extra: dict | None = None) -> dict[str, Path]:
+    """Write the commissioning's files into ``out``; returns {kind: path} of those written.
+
+    ``extra``: more top-level entries of result.json (e.g. the acceptance verdict)."""
     out = Path(out)
     want = set(which or FILES)
     files: dict[str, Path] = {}
@@ -63,7 +65,7 @@ def write_all(out: Path, result, m: solver.Map, *, data=None, renderer=None, pai
         return files[kind]
 
     extra = {"heatmap": {"z_m": m.z_m, "worst_sigma3_m": _finite(m.worst_sigma3_m),
-                         "covered": m.covered}}
+                         "covered": m.covered}, **(extra or {})}
     if (p := path("result")) is not None:
         solver.write_result(p, result, extra)
     if (p := path("anchors_csv")) is not None:

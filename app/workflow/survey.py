@@ -17,6 +17,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from app.core.acceptance import HEIGHT_RANGE_M, survey_units
 from app.core.flow import MIN_SURVEYED_ANCHORS, SurveyStatus
 from app.core.ranging_data import Survey, read_survey
 
@@ -104,7 +105,7 @@ def check_table(rows: Sequence[Sequence[str]], anchors: Iterable[str], *,
     ``lines`` (one per row) are the file lines of the rows, for messages.
     """
     anchors = list(anchors)
-    problems: list[CellProblem] = []
+    problems: list[CellProblem] = magnitude_problems(rows)
     ids, xyz, std = [], [], []
     seen: dict[str, int] = {}
     for r, row in enumerate(rows):
@@ -172,6 +173,44 @@ def check_table(rows: Sequence[Sequence[str]], anchors: Iterable[str], *,
                           errors=tuple(p.text() for p in problems) + tuple(errors),
                           warnings=tuple(warnings))
     return SurveyCheck(survey, status, tuple(problems))
+
+
+def _quiet(text: str) -> float:
+    try:
+        v = parse_metres(text)
+    except ValueError:
+        return math.nan
+    return math.nan if v is None else v
+
+
+def magnitude_problems(rows: Sequence[Sequence[str]]) -> list[CellProblem]:
+    """A table typed in cm or mm (app.core.acceptance.survey_units), else heights that
+    are not mounting heights like the others."""
+    idx, ids, raw = [], [], []
+    for r, row in enumerate(rows):
+        cells = [str(c) if c is not None else "" for c in row] + [""] * (5 - len(row))
+        vals = [_quiet(t) for t in cells[1:4]]
+        if any(math.isfinite(v) for v in vals):
+            idx.append(r)
+            ids.append(cells[0].strip() or f"row {r + 1}")
+            raw.append(vals)
+    if not raw:
+        return []
+    xyz = np.array(raw, dtype=float)
+    unit = survey_units(xyz)
+    if unit is not None:
+        col = "z" if np.isfinite(xyz[:, 2]).any() else "x"
+        return [CellProblem(idx[0], col, unit.message(ids))]
+    z = xyz[:, 2]
+    out = []
+    for k in np.nonzero(np.isfinite(z))[0]:
+        others = np.delete(z, k)
+        others = others[np.isfinite(others)]
+        ref = float(np.median(others)) if others.size else 3.0
+        if not (HEIGHT_RANGE_M[0] <= z[k] <= HEIGHT_RANGE_M[1]) and abs(z[k] - ref) > 10.0:
+            out.append(CellProblem(idx[k], "z", f"{z[k]:g} m is not a mounting height (the "
+                                   f"others are about {ref:g} m): typed in cm or mm?"))
+    return out
 
 
 def read_table(path) -> tuple[list[list[str]], list[int]]:

@@ -1,0 +1,59 @@
+"""The acceptance gate as the commands and the wizard run it (app.core.acceptance).
+
+:func:`solve_and_accept` solves with the survey and without it (the ranges' own shape), and
+judges the survey against the ranges. A survey so wrong that the aligned solve cannot even
+be computed is still judged from the relative solve, so the technician learns which rows
+are wrong instead of reading a solver error.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from app.core.acceptance import Acceptance, assess
+from app.core.ranging_data import RangeData, Survey
+from app.errors import CalibrationError, QualityError
+from app.workflow import solver
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class Accepted:
+    """The aligned result (None when it could not be computed), the relative one, the verdict."""
+
+    aligned: object
+    relative: object
+    acceptance: Acceptance
+    error: str = ""
+
+
+def solve_and_accept(data: RangeData, survey: Survey, *, sigma_uwb_m: float | None = None,
+                     progress=None, should_stop=None, relative=None) -> Accepted:
+    """Both solves and the verdict. ``relative``: a relative solve of the same data already
+    at hand (else it is computed)."""
+    error = ""
+    try:
+        aligned = solver.solve(data, survey, sigma_uwb_m=sigma_uwb_m, progress=progress,
+                               should_stop=should_stop)
+    except CalibrationError as exc:
+        aligned, error = None, str(exc)
+    if relative is None:
+        relative = solver.solve(data, None, sigma_uwb_m=sigma_uwb_m, should_stop=should_stop)
+    verdict = assess(survey, relative, aligned)
+    if error and verdict.ok:
+        verdict = Acceptance(False, messages=(f"the solve with the survey failed: {error}",),
+                             notes=verdict.notes)
+    return Accepted(aligned, relative, verdict, error)
+
+
+def summary(verdict: Acceptance) -> str:
+    """One line for the CLI: what contradicts the ranges and why."""
+    return "the survey contradicts the ranges: " + "; ".join(verdict.messages)
+
+
+def require(verdict: Acceptance, where: str = "") -> None:
+    """QualityError (exit 1) naming the rows unless the site is accepted."""
+    if not verdict.ok:
+        raise QualityError(summary(verdict) + (f" ({where})" if where else ""))
