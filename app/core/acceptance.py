@@ -261,7 +261,7 @@ def survey_vs_ranges(ids, xyz_m, std_m, relative_m, relative_sigma_m, *, lines=N
             messages.append(f"the surveyed distances are {scale:.0f} times the ranged ones: the "
                             f"survey is in {u}; divide every coordinate by {f:g}")
     if not cause:
-        swap = _swap(rel, sv, tol, k, bad)
+        swap = _swap(rel, sv, tol, k)
         if swap is not None:
             (i, j), fixed = swap
             cause, swapped = "swap", (ids[i], ids[j])
@@ -314,13 +314,11 @@ def _scale(rel, sv) -> float:
     return float(np.median(ratios)) if ratios else 1.0
 
 
-def _swap(rel, sv, tol, k, bad):
+def _swap(rel, sv, tol, k):
     """The pair of rows whose exchange makes every row agree (the cheapest such) and that
     fit (rows in the exchanged order), or None."""
     best = None
     for i, j in itertools.combinations(range(len(sv)), 2):
-        if i not in bad and j not in bad:
-            continue
         s2 = sv.copy()
         s2[[i, j]] = s2[[j, i]]
         t2 = tol.copy()

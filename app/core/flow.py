@@ -335,8 +335,10 @@ class Flow:
         r = s.result
         if r is None:
             return Verdict.of(["no solve with the survey yet: wait for the first result"], [])
+        bad = s.acceptance is not None and not s.acceptance.ok
         if not r.success:
-            return Verdict.of([f"the solve failed: {r.message}"], list(r.warnings))
+            return Verdict.of([f"the solve failed: {r.message}"]
+                              + (list(s.acceptance.messages) if bad else []), list(r.warnings))
         if not r.surveyed:
             return Verdict.of(["the newest solve has no survey; wait for the aligned result"], [])
         warnings = list(r.warnings)
@@ -344,8 +346,9 @@ class Flow:
         if a is None:
             return Verdict.of(["the survey is being checked against the ranges"], warnings)
         if not a.ok:
-            return Verdict.of(["the site is not commissioned: the survey contradicts the "
-                               "ranges"] + list(a.messages), warnings)
+            return Verdict.of(["the survey contradicts the ranges, so the site cannot be "
+                               "accepted: correct the survey rows named below"]
+                              + list(a.messages), warnings)
         if r.outliers:
             warnings.append(f"{r.outliers} range(s) rejected as outliers (NLOS or reflections)")
         if self.max_sigma3_m is not None and not (r.worst_sigma3_m <= self.max_sigma3_m):

@@ -6,6 +6,7 @@ from dataclasses import replace
 
 from PySide6.QtGui import QColor
 
+from app.core.acceptance import Acceptance
 from app.core.flow import MIN_RANGES_PER_LINK, DeviceCal, PageId, ResultStatus, StopStatus
 from app.workflow.survey import COLUMNS
 from tests.gui.conftest import devices
@@ -79,6 +80,9 @@ def test_uncertainty_page_needs_an_aligned_result(wizard):
     page.tick()
     assert not page.isComplete()
     s.result = ResultStatus(True, "ok", True, anchors=5, worst_sigma3_m=0.1)
+    page.tick()
+    assert not page.isComplete()  # the survey is not yet judged against the ranges
+    s.acceptance = Acceptance(True)
     page.tick()
     assert page.isComplete()
 

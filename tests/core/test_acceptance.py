@@ -1,0 +1,96 @@
+"""The acceptance gate (app.core.acceptance) on synthetic halls: truth is the hall's layout.
+
+A good survey passes; two swapped rows, a one-cell typo and a survey in centimetres are
+named for what they are, on every seed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.core import scenarios
+from app.core.acceptance import assess, survey_units
+from app.core.ranging_data import Survey
+from app.core.topology import SolveOptions, solve_topology
+
+SEEDS = range(4)
+#: Ranges per pair: a commissioning averages many (the demo: hundreds per link).
+REPEATS = 10
+
+
+def _solves(seed, xyz=None):
+    sc = scenarios.hall(seed, nlos_fraction=0.05, survey="corners+heights", repeats=REPEATS)
+    sv = sc.survey
+    if xyz is not None:
+        sv = Survey.from_rows(sv.ids, xyz, sv.std_m, source="survey.csv")
+    opts = SolveOptions(sigma_uwb_m=sc.sigma_uwb_m)
+    rel = solve_topology(sc.ranges, None, opts)
+    try:
+        al = solve_topology(sc.ranges, sv, opts)
+    except ValueError:
+        al = None
+    return sc, sv, rel, al
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_good_survey_passes(seed):
+    sc, sv, rel, al = _solves(seed)
+    v = assess(sv, rel, al)
+    assert v.ok, v.messages
+    assert not v.rows and v.chi2_dof < 4
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_two_swapped_rows_are_named(seed):
+    sc = scenarios.hall(seed, survey="corners+heights", repeats=REPEATS)
+    rng = np.random.default_rng(seed)
+    i, j = sorted(rng.choice(4, 2, replace=False))  # two of the fully surveyed corners
+    xyz = sc.survey.xyz_m.copy()
+    xyz[[i, j]] = xyz[[j, i]]
+    _, sv, rel, al = _solves(seed, xyz)
+    v = assess(sv, rel, al)
+    assert not v.ok
+    assert v.cause == "swap" and set(v.swapped) == {sv.ids[i], sv.ids[j]}
+    assert {r.id for r in v.rows} == {sv.ids[i], sv.ids[j]}
+    truth_gap = np.linalg.norm(sc.position(sv.ids[i]) - sc.position(sv.ids[j]))
+    for r in v.rows:  # how far the row is from the truth it claims
+        assert r.distance_m == pytest.approx(truth_gap, abs=0.1)
+    assert any(f"rows {i + 1} ({sv.ids[i]}) and {j + 1} ({sv.ids[j]})" in m for m in v.messages)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_a_one_cell_typo_names_the_row_and_the_column(seed, axis):
+    sc = scenarios.hall(seed, survey="corners+heights", repeats=REPEATS)
+    row = seed % 4
+    xyz = sc.survey.xyz_m.copy()
+    xyz[row, axis] += 1.0 if axis == 2 else 3.0
+    _, sv, rel, al = _solves(seed, xyz)
+    v = assess(sv, rel, al)
+    assert not v.ok
+    assert [r.id for r in v.rows] == [sv.ids[row]], v.messages
+    assert v.cause == "typo"
+    expected = sc.position(sv.ids[row])[axis]
+    assert v.rows[0].expected_m[axis] == pytest.approx(expected, abs=0.1)
+    assert any(f"column '{'xyz'[axis]}'" in m for m in v.messages)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_horizontal_centimetres_are_found_from_the_ranged_distances(seed):
+    sc = scenarios.hall(seed, survey="corners+heights", repeats=REPEATS)
+    xyz = sc.survey.xyz_m.copy()
+    xyz[:, :2] *= 100.0  # heights in metres, x and y in cm: magnitudes alone are not enough
+    assert survey_units(xyz) is None
+    _, sv, rel, al = _solves(seed, xyz)
+    v = assess(sv, rel, al)
+    assert not v.ok and v.cause == "units" and v.unit == "cm"
+
+
+@pytest.mark.parametrize("factor, unit", [(100.0, "cm"), (1000.0, "mm")])
+def test_a_survey_in_cm_or_mm_is_named_from_the_magnitudes(factor, unit):
+    sc = scenarios.hall(1, survey="corners+heights")
+    u = survey_units(sc.survey.xyz_m * factor)
+    assert u is not None and u.unit == unit
+    np.testing.assert_allclose(u.converted_m, sc.survey.xyz_m, atol=1e-9)
+    assert survey_units(sc.survey.xyz_m) is None
