@@ -106,7 +106,7 @@ def check_table(rows: Sequence[Sequence[str]], anchors: Iterable[str], *,
     """
     anchors = list(anchors)
     problems: list[CellProblem] = magnitude_problems(rows)
-    ids, xyz, std = [], [], []
+    ids, xyz, std, kept = [], [], [], []
     seen: dict[str, int] = {}
     for r, row in enumerate(rows):
         cells = [str(c) if c is not None else "" for c in row] + [""] * (5 - len(row))
@@ -157,6 +157,7 @@ def check_table(rows: Sequence[Sequence[str]], anchors: Iterable[str], *,
             bad = True
         if not bad:
             seen[dev] = r
+            kept.append(r)
             ids.append(dev)
             xyz.append([math.nan if v is None else v for v in (x, y, z)])
             std.append(math.nan if s is None else s)
@@ -168,7 +169,8 @@ def check_table(rows: Sequence[Sequence[str]], anchors: Iterable[str], *,
     if lines is not None:
         problems = [CellProblem(p.row, p.column, p.message, int(lines[p.row])) for p in problems]
     if not problems and ids:
-        survey = Survey.from_rows(ids, arr, std, source=source)
+        survey = Survey.from_rows(ids, arr, std, source=source,
+                                  lines=None if lines is None else [int(lines[r]) for r in kept])
     status = SurveyStatus(full=tuple(full), height_only=tuple(height),
                           errors=tuple(p.text() for p in problems) + tuple(errors),
                           warnings=tuple(warnings))
