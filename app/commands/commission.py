@@ -93,6 +93,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-sigma3", type=_positive, metavar="M",
                    help="quality check: exit 1 (after writing) if the heatmap's worst covered "
                    "3-sigma error exceeds M metres")
+    p.add_argument("--verify", metavar="POINTS.csv",
+                   help="verification points id,x,y,z[,std_m] (tape-measured, metres): the tag "
+                   "is put on each after the solve and located; verification.csv compares the "
+                   "error with the predicted 3-sigma there")
     p.add_argument("--timeout", type=_positive, default=60.0, metavar="S",
                    help="give up on a pair or a stop after S seconds without enough data (default 60)")
     p.set_defaults(func=run)
@@ -111,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
                              recalibrate=args.recalibrate, write_devices=args.write_devices,
                              reference_clock=args.reference_clock, sigma_uwb_m=args.sigma_uwb,
                              max_sigma3_m=args.max_sigma3, heatmap_step_m=args.heatmap_step,
-                             timeout_s=args.timeout)
+                             timeout_s=args.timeout, verify_path=args.verify)
     t0 = time.monotonic()
     stop = threading.Event()
 

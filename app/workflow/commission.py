@@ -22,7 +22,7 @@ from app.core.flow import MIN_ANCHORS_PER_STOP, MIN_RANGES_PER_LINK, Flow, PageI
 from app.core.site import load_site
 from app.errors import InputError, LinkError, QualityError
 from app.workflow import devicecal as dc
-from app.workflow import accept, exports, solver
+from app.workflow import accept, exports, solver, verify
 from app.workflow import ranges as rg
 from app.workflow.collect import Collector
 from app.workflow.simsite import SimulatedSite
@@ -53,6 +53,8 @@ class CommissionOptions:
     heatmap_step_m: float | None = None
     #: Seconds (host) to wait for a pair's or a stop's data before giving up.
     timeout_s: float = 60.0
+    #: Verification points CSV (id,x,y,z[,std_m]): the tag is put on each after the solve.
+    verify_path: str | None = None
 
 
 @dataclass
@@ -73,6 +75,7 @@ class CommissionReport:
     lost: int = 0
     warnings: list[str] = field(default_factory=list)
     acceptance: object = None
+    verification: list | None = None
 
 
 def _require(verdict: Verdict, what: str) -> None:
@@ -280,6 +283,8 @@ class _Run:
         say(0.92, f"solved: sigma_UWB {res.sigma_uwb_m:.3f} m, {s.result.outliers} outlier(s), "
             f"3-sigma {_nanmin(m.sigma3_m):.3f} .. {m.worst_sigma3_m:.3f} m over "
             f"{100 * m.covered:.0f} % of the floor")
+        if opts.verify_path is not None:
+            self.verify(res)
         files = exports.write_all(self.out, res, m, data=self.ranges, renderer=renderer,
                                   pairs=self.report.pairs, delays=self.report.delays,
                                   calibrations=s.calibrations,
@@ -287,9 +292,30 @@ class _Run:
         if acc.acceptance.ok:  # a rejected survey is not the site's commissioning
             exports.save_to_store(self.store, self.site, res, self.check, s.devices,
                                   self.report.session_id)
+        if self.report.verification is not None:
+            files["verification"] = self.out / "verification.csv"
+            verify.write_csv_file(files["verification"], self.report.verification)
         self.report.files = files
         s.exported = tuple(str(p) for p in files.values())
         say(1.0, f"{len(files)} files written to {self.out}")
+
+    def verify(self, res) -> None:
+        """The tag on every verification point, located with the anchors' prior (eq. 17)."""
+        points = verify.read_points(self.opts.verify_path)
+        tag = self.tags[0]
+        ex = verify.measure(self.sim, self.station, [d.id for d in self.session.devices], tag,
+                            self.anchors, points, dwell_s=self.opts.stop_seconds / self.opts.speed,
+                            timeout_s=self.opts.timeout_s, should_stop=self.stop,
+                            say=lambda k, p: self.say(0.93, f"verification: tag {tag} on point "
+                                                      f"{p} ({k + 1} of {len(points.ids)})"))
+        checks = verify.check_all(res, ex, self.session.calibrations, self.shape, self.anchors,
+                                  tag, points, self.sigma_one)
+        self.report.verification = checks
+        for c in checks:
+            self.say(-1, f"{c.id:<8} error {c.error_h_m:.3f} m horizontal, {c.error_3d_m:.3f} m 3-D; "
+                     f"predicted 3-sigma {c.sigma3_h_m:.3f} / {c.sigma3_3d_m:.3f} m: "
+                     f"{'pass' if c.passed else 'FAIL'} {c.note}".rstrip())
+        self.say(0.95, verify.summary(checks))
 
     def close(self) -> None:
         st = self.station
@@ -322,6 +348,8 @@ def check_inputs(site_path, survey_path, out_dir, options: CommissionOptions | N
             d.id for d in site.devices if d.role in ("anchor", "tag")]:
         raise InputError(f"--reference-clock {opts.reference_clock}: the site has no anchor or "
                          "tag with that id")
+    if opts.verify_path is not None:
+        verify.read_points(opts.verify_path)  # bad points: exit 2 before anything runs
     if not any(d.role == "tag" for d in site.devices) or not site.tag_path:
         raise InputError(f"{site.source}: the site has no tag with a tag path; topology "
                          "discovery needs a tag carried to several stops")

@@ -139,6 +139,10 @@ class SimulatedSite:
         pos = self.site.device(device_id).position_m
         self.request("move", id=device_id, position=list(pos))
 
+    def place_tag(self, tag: str, xyz_m) -> None:
+        """Put the tag on a tape-measured point (x, y, z) [m] and leave it there."""
+        self.request("move", id=tag, position=[float(v) for v in xyz_m])
+
     def tag_to_stop(self, tag: str, stop: int) -> None:
         """Carry the tag to stop ``stop`` of the site's tag path and leave it there."""
         self.request("tag", id=tag, stop=int(stop))
