@@ -4,7 +4,8 @@
 # Usage: system-deps.sh            install what is missing (as root), else print the command
 set -u
 PKGS="libgl1 libegl1 libxkbcommon0 libfontconfig1 libdbus-1-3 libglib2.0-0 fonts-dejavu-core \
-libxcb-cursor0 libxkbcommon-x11-0 libxcb-icccm4 libxcb-keysyms1 libxcb-shape0"
+libxcb-cursor0 libxkbcommon-x11-0 libxcb-icccm4 libxcb-keysyms1 libxcb-shape0 \
+poppler-utils"
 # python3-venv only where the interpreter cannot make a virtual environment by itself
 "${PYTHON:-python3}" -c "import ensurepip, venv" 2>/dev/null || PKGS="$PKGS python3-venv"
 
