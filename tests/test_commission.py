@@ -50,11 +50,19 @@ def test_every_output_file_is_written_and_readable(run):
     doc = run["result"]
     assert {"devices", "outliers", "sigma_uwb_m", "warnings"} <= set(doc)
     anchors = _rows(out / "anchors.csv")
-    assert [r["id"] for r in anchors] == sorted(r["id"] for r in anchors) or len(anchors) == 8
-    assert set(anchors[0]) == {"id", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z"}
+    assert [r["id"] for r in anchors] == [f"A{k}" for k in range(1, 9)]  # sorted by id
+    assert list(anchors[0]) == ["id", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z", "sigma_level"]
+    assert {r["sigma_level"] for r in anchors} == {"1-sigma"}
     assert {r["id"] for r in anchors} == {f"A{k}" for k in range(1, 9)}
     yaml = (out / "anchors.yaml").read_text().splitlines()
-    assert sum(1 for line in yaml if line.startswith("A") and "{x: " in line) == 8
+    numbered = [line.split(":", 1)[0] for line in yaml if "{x: " in line]
+    assert numbered == [str(k) for k in range(8)]  # LPS anchor numbers 0-255
+    mapping = _rows(out / "anchors_lps_ids.csv")
+    assert [(r["lps_id"], r["label"]) for r in mapping] == [(str(k), f"A{k + 1}") for k in range(8)]
+    # the numbers carry the labelled anchors' positions
+    pos = {d["id"]: d["position"] for d in doc["devices"]}
+    first = yaml[[k for k, line in enumerate(yaml) if line.startswith("0:")][0]]
+    assert f"x: {pos['A1'][0]:.4f}" in first
     heat = _rows(out / "heatmap.csv")
     assert set(heat[0]) == {"x", "y", "sigma3_m"} and len(heat) > 1000
     assert (out / "heatmap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -167,6 +175,9 @@ def test_known_devices_skip_calibration_and_the_quality_check_fails_after_writin
     rows = _rows(out / "device_calibration.csv")
     assert rows and all(r["source"] == "database" for r in rows)
     assert (out / "result.json").exists() and (out / "heatmap.png").exists()
+    # no pair measured: pairs.csv says so (header only) and so does the run
+    assert (out / "pairs.csv").read_text().strip() == "a,b,measured_m,true_m,rssi_dbm"
+    assert "no hardware-delay pairs were measured" in proc.stderr
 
 
 def _one_line_exit_2(proc):

@@ -97,6 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="verification points id,x,y,z[,std_m] (tape-measured, metres): the tag "
                    "is put on each after the solve and located; verification.csv compares the "
                    "error with the predicted 3-sigma there")
+    p.add_argument("--technician", metavar="NAME", help="who commissions the site (for report.pdf)")
     p.add_argument("--timeout", type=_positive, default=60.0, metavar="S",
                    help="give up on a pair or a stop after S seconds without enough data (default 60)")
     p.set_defaults(func=run)
@@ -115,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
                              recalibrate=args.recalibrate, write_devices=args.write_devices,
                              reference_clock=args.reference_clock, sigma_uwb_m=args.sigma_uwb,
                              max_sigma3_m=args.max_sigma3, heatmap_step_m=args.heatmap_step,
-                             timeout_s=args.timeout, verify_path=args.verify)
+                             timeout_s=args.timeout, verify_path=args.verify,
+                             technician=args.technician or "")
     t0 = time.monotonic()
     stop = threading.Event()
 
@@ -131,6 +133,13 @@ def run(args: argparse.Namespace) -> int:
 
         render_png(path, grid, ellipses, relative=relative)
 
+    def reporter(path, content):
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+        from app.gui.report import write_pdf  # Qt only for the PDF
+
+        write_pdf(path, content)
+
     check_inputs(args.simulate, args.survey, args.output, opts)  # bad input: before the database
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -141,7 +150,8 @@ def run(args: argparse.Namespace) -> int:
         raise
     try:
         report = commission(args.simulate, args.survey, args.output, store, opts,
-                            progress=progress, should_stop=stop.is_set, renderer=renderer)
+                            progress=progress, should_stop=stop.is_set, renderer=renderer,
+                            reporter=reporter)
     finally:
         for s, h in previous.items():
             signal.signal(s, h)

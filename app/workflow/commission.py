@@ -22,7 +22,7 @@ from app.core.flow import MIN_ANCHORS_PER_STOP, MIN_RANGES_PER_LINK, Flow, PageI
 from app.core.site import load_site
 from app.errors import InputError, LinkError, QualityError
 from app.workflow import devicecal as dc
-from app.workflow import accept, exports, solver, verify
+from app.workflow import accept, exports, report, solver, verify
 from app.workflow import ranges as rg
 from app.workflow.collect import Collector
 from app.workflow.simsite import SimulatedSite
@@ -55,6 +55,8 @@ class CommissionOptions:
     timeout_s: float = 60.0
     #: Verification points CSV (id,x,y,z[,std_m]): the tag is put on each after the solve.
     verify_path: str | None = None
+    #: Who commissioned the site (for the customer report).
+    technician: str = ""
 
 
 @dataclass
@@ -187,6 +189,8 @@ class _Run:
         if result is not None:
             self.report.warnings += list(result.warnings)
         self.report.delays, self.report.pairs = result, recs
+        if not recs:
+            self.report.warnings.append(exports.pairs_note(recs))
         s.calibrations = dc.calibrations(s.devices, result, known, {}, "")
         _require(self.flow.check(PageId.DEVICE_CAL, s), "device calibration")
         n = dc.save(store, s.devices, s.calibrations, {}, clock_kind="", clock_reference="",
@@ -257,7 +261,7 @@ class _Run:
                  f"{self.sigma_one:.3f} m{moving}); solving")
 
     # --- 4. geometric alignment, 5. uncertainty, 6. export ------------------------------------
-    def solve_and_export(self, renderer) -> None:
+    def solve_and_export(self, renderer, reporter=None) -> None:
         s, opts, say = self.session, self.opts, self.say
         s.survey = self.check.status
         _require(self.flow.check(PageId.SURVEY, s), "survey")
@@ -295,9 +299,21 @@ class _Run:
         if self.report.verification is not None:
             files["verification"] = self.out / "verification.csv"
             verify.write_csv_file(files["verification"], self.report.verification)
+        if reporter is not None:
+            files["report"] = self.out / "report.pdf"
+            reporter(files["report"], self.report_content(res, m, files.get("heatmap_png")))
         self.report.files = files
         s.exported = tuple(str(p) for p in files.values())
         say(1.0, f"{len(files)} files written to {self.out}")
+
+    def report_content(self, res, m, png):
+        """What report.pdf says (app.workflow.report)."""
+        s = self.session
+        return report.content(site=self.site.name, technician=self.opts.technician, result=res,
+                              heatmap=m, devices=s.devices, calibrations=s.calibrations,
+                              acceptance=s.acceptance, verification=self.report.verification,
+                              warnings=self.report.warnings, max_sigma3_m=self.opts.max_sigma3_m,
+                              heatmap_png=png)
 
     def verify(self, res) -> None:
         """The tag on every verification point, located with the anchors' prior (eq. 17)."""
@@ -363,11 +379,13 @@ def check_inputs(site_path, survey_path, out_dir, options: CommissionOptions | N
 
 def commission(site_path, survey_path, out_dir, store, options: CommissionOptions | None = None,
                *, progress: Callable[[float, str], None] | None = None,
-               should_stop: Callable[[], bool] | None = None, renderer=None) -> CommissionReport:
+               should_stop: Callable[[], bool] | None = None, renderer=None,
+               reporter=None) -> CommissionReport:
     """Run every step on the simulated site; files into ``out_dir``, records into ``store``.
 
     ``progress(fraction, text)`` (fraction -1 for detail lines); ``renderer`` draws the
-    heatmap PNG (app.gui.heatmap_image.render_png; None: no PNG).
+    heatmap PNG (app.gui.heatmap_image.render_png; None: no PNG); ``reporter(path, content)``
+    writes report.pdf (app.gui.report.write_pdf; None: no report).
 
     Raises InputError (bad site, survey or options: before anything runs), LinkError (a
     device that does not answer), QualityError (after writing everything, when the worst
@@ -381,7 +399,7 @@ def commission(site_path, survey_path, out_dir, store, options: CommissionOption
         run.connect()
         run.calibrate()
         run.topology()
-        run.solve_and_export(renderer)
+        run.solve_and_export(renderer, reporter)
     finally:
         run.close()
     report = run.report

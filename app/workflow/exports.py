@@ -25,7 +25,8 @@ log = logging.getLogger(__name__)
 
 FILES = {
     "result": "result.json", "anchors_csv": "anchors.csv", "anchors_json": "anchors.json",
-    "anchors_lps_yaml": "anchors.yaml", "heatmap_csv": "heatmap.csv",
+    "anchors_lps_yaml": "anchors.yaml", "anchors_lps_ids": "anchors_lps_ids.csv",
+    "heatmap_csv": "heatmap.csv",
     "heatmap_png": "heatmap.png", "ranges": "ranges.csv",
     "device_calibration": "device_calibration.csv", "pairs": "pairs.csv",
 }
@@ -40,7 +41,10 @@ def write_calibration_csv(path: Path, cals: Mapping[str, DeviceCal]) -> None:
 
 
 def write_pairs_csv(path: Path, pairs: Sequence, delays) -> None:
-    """``a,b,measured_m,true_m,rssi_dbm`` of every pair exchange (``uwbc hw-delay`` input)."""
+    """``a,b,measured_m,true_m,rssi_dbm`` of every pair exchange (``uwbc hw-delay`` input).
+
+    Without pairs (every delay came from the database) the file has the header only, and
+    the commissioning says so (:func:`pairs_note`)."""
     rows = []
     for p in pairs:
         for m, r in zip(p.measured_m, p.rssi_dbm):
@@ -73,7 +77,9 @@ def write_all(out: Path, result, m: solver.Map, *, data=None, renderer=None, pai
     if (p := path("anchors_json")) is not None:
         solver.write_anchors_json(p, result)
     if (p := path("anchors_lps_yaml")) is not None:
-        solver.write_anchors_lps_yaml(p, result)
+        ids = solver.write_anchors_lps_yaml(p, result)
+        files["anchors_lps_ids"] = out / FILES["anchors_lps_ids"]  # the numbers' labels
+        solver.write_lps_ids_csv(files["anchors_lps_ids"], ids)
     if (p := path("heatmap_csv")) is not None:
         solver.write_heatmap_csv(p, m)
     if renderer is not None and (p := path("heatmap_png")) is not None:
@@ -88,11 +94,17 @@ def write_all(out: Path, result, m: solver.Map, *, data=None, renderer=None, pai
         write_calibration_csv(p, calibrations)
     else:
         files.pop("device_calibration", None)
-    if pairs and (p := path("pairs")) is not None:
-        write_pairs_csv(p, pairs, delays)
-    else:
-        files.pop("pairs", None)
+    if (p := path("pairs")) is not None:
+        write_pairs_csv(p, pairs, delays)  # header only: no pair was measured
     return files
+
+
+def pairs_note(pairs: Sequence) -> str:
+    """A note for the technician when no hardware-delay pair was measured ("" otherwise)."""
+    if pairs:
+        return ""
+    return ("no hardware-delay pairs were measured (every delay came from the calibration "
+            "database): pairs.csv has the header only")
 
 
 def save_to_store(store, site, result, survey_check, devices: Sequence[DeviceStatus],

@@ -153,14 +153,20 @@ def _anchor_index(result: TopologyResult) -> list[int]:
     return [k for k, r in enumerate(result.roles) if r == "anchor"]
 
 
+def natural_key(device_id: str):
+    """Sort key putting A2 before A10."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", device_id)]
+
+
 def write_anchors_csv(path: Path, result: TopologyResult) -> None:
-    """``id,x,y,z,sigma_x,sigma_y,sigma_z`` [m] of every anchor."""
+    """``id,x,y,z,sigma_x,sigma_y,sigma_z,sigma_level`` [m] of every anchor, sorted by id;
+    the sigmas are 1-sigma (``sigma_level`` says so on every row)."""
     rows = []
-    for k in _anchor_index(result):
+    for k in sorted(_anchor_index(result), key=lambda k: natural_key(result.ids[k])):
         s = np.sqrt(np.clip(np.diag(result.marginals_m2[k]), 0, None))
         rows.append([result.ids[k], *(format_float(v, 4) for v in result.positions_m[k]),
-                     *(format_float(v, 4) for v in s)])
-    write_csv(path, ["id", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z"], rows)
+                     *(format_float(v, 4) for v in s), "1-sigma"])
+    write_csv(path, ["id", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z", "sigma_level"], rows)
 
 
 def write_anchors_json(path: Path, result: TopologyResult) -> None:
@@ -176,13 +182,28 @@ def _yaml_key(d: str) -> str:
     return '"' + d.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def write_anchors_lps_yaml(path: Path, result: TopologyResult) -> None:
-    """The Loco Positioning System mapping ``ID: {x: .., y: .., z: ..}``."""
+def lps_ids(ids) -> dict[str, int]:
+    """Integer anchor ids 0-255 for the Loco Positioning System: the labels themselves when
+    every one is already such a number, else 0, 1, ... in id order."""
+    ids = list(ids)
+    if all(d.isdigit() and int(d) <= 255 for d in ids) and len({int(d) for d in ids}) == len(ids):
+        return {d: int(d) for d in ids}
+    if len(ids) > 256:
+        raise InputError(f"{len(ids)} anchors: the Loco Positioning System numbers at most 256")
+    return {d: k for k, d in enumerate(sorted(ids, key=natural_key))}
+
+
+def write_anchors_lps_yaml(path: Path, result: TopologyResult) -> dict[str, int]:
+    """The Loco Positioning System mapping ``N: {x: .., y: .., z: ..}`` with integer anchor
+    ids (0-255); returns {label: N} (written alongside by :func:`write_lps_ids_csv`)."""
     frame = "relative frame" if result.relative else "survey frame"
-    lines = [f"# anchor positions [m] from uwbc commission ({frame})"]
-    for k in _anchor_index(result):
+    idx = _anchor_index(result)
+    ids = lps_ids([result.ids[k] for k in idx])
+    lines = [f"# anchor positions [m] from uwbc commission ({frame}); anchor number: label",
+             "# " + ", ".join(f"{n}: {d}" for d, n in sorted(ids.items(), key=lambda t: t[1]))]
+    for k in sorted(idx, key=lambda k: ids[result.ids[k]]):
         x, y, z = result.positions_m[k]
-        lines.append(f"{_yaml_key(result.ids[k])}: {{x: {x:.4f}, y: {y:.4f}, z: {z:.4f}}}")
+        lines.append(f"{ids[result.ids[k]]}: {{x: {x:.4f}, y: {y:.4f}, z: {z:.4f}}}")
     p = Path(path)
     tmp = p.with_name(f".{p.name}.tmp")
     try:
@@ -191,6 +212,13 @@ def write_anchors_lps_yaml(path: Path, result: TopologyResult) -> None:
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise InputError(f"{p}: cannot write ({exc.strerror})") from None
+    return ids
+
+
+def write_lps_ids_csv(path: Path, ids: dict[str, int]) -> None:
+    """``lps_id,label``: which anchor each LPS number is."""
+    write_csv(path, ["lps_id", "label"], [[str(n), d] for d, n in sorted(ids.items(),
+                                                                          key=lambda t: t[1])])
 
 
 def write_heatmap_csv(path: Path, m: Map) -> None:
