@@ -76,7 +76,7 @@ def report_html(c, image_names: dict[str, str]) -> str:
     if "heatmap" in image_names:
         caption = ("Predicted horizontal tag error (3σ) over the floor, anchors with their 3σ "
                    "ellipses" + (", on the floor plan" if "plan" in image_names else "") + ".")
-        parts.append(f"<h2>Localization uncertainty map</h2>"
+        parts.append(f"<h2 style='page-break-before: always'>Localization uncertainty map</h2>"
                      f"<p><img src='{image_names['heatmap']}' width='560'></p>"
                      f"<p class='note'>{html.escape(caption)}</p>")
     for t in tables[2:]:

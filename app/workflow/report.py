@@ -106,7 +106,7 @@ def content(*, site: str, technician: str, result, heatmap, devices=(), calibrat
                       "pass" if c.passed else "FAIL") for c in verification)
         tables.append(Table("Verification points (tag on tape-measured points)",
                             ("id", "x", "y", "z", "meas. x", "meas. y", "meas. z", "err. horiz.",
-                             "err. 3-D", "pred. 3σ horiz.", ""), rows,
+                             "err. 3-D", "pred. 3σ horiz.", "verdict"), rows,
                             "Errors and predicted 3σ in metres; the tag was located with the "
                             "anchors' uncertainty (eq. 17)."))
         line = (f"{ok} of {len(verification)} verification points ({100 * share:.0f} %) lie "
