@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "solve",
     "heatmap",
     "commission",
+    "check",
     "export",
     "devices",
     "pans_record",
