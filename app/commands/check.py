@@ -56,7 +56,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         store.close()
     print(f"{'anchor':<8}{'links':>6}{'chi2':>10}{'p':>10}  verdict", file=sys.stderr)
-    for t in report.tests:
+    from app.workflow.solver import natural_key
+
+    for t in sorted(report.tests, key=lambda t: natural_key(t.id)):
         verdict = (f"MOVED by {t.move_m:.3f} m, now at "
                    + ", ".join(f"{v:.3f}" for v in t.position_m) if t.moved else "in place")
         p = f"{t.p_value:.1e}" if math.isfinite(t.p_value) else "-"

@@ -145,7 +145,7 @@ def check(site_path, result_path, out_dir, store, *, speed: float = 2.0,
     links = _links(ex, cals, shape, ids, skip)
     pos = np.array([res.position(a) for a in ids])
     cov = res.anchor_cov_m2
-    first = rv.moved_anchors(ids, pos, cov, links, alpha=math.inf)[1]  # everyone's statistics
+    first = rv.moved_anchors(ids, pos, cov, links, alpha=0.0)[1]  # all links, nobody flagged
     moved, _ = rv.moved_anchors(ids, pos, cov, links)
     held = [k for k in range(len(ids)) if k not in moved]
     new_pos, new_cov = pos.copy(), cov.copy()
@@ -168,12 +168,18 @@ def check(site_path, result_path, out_dir, store, *, speed: float = 2.0,
     doc = result_to_dict(updated)
     doc["moved"] = report.moved
     doc["revisit"] = {"links": len(links), "alpha": rv.ALPHA, "anchors": [
-        {"id": t.id, "links": t.links, "chi2": t.chi2, "p_value": t.p_value, "moved": t.moved,
-         "move_m": t.move_m if t.moved else None, "worst_link": t.worst_link,
-         "worst_residual_m": t.worst_residual_m} for t in report.tests]}
+        {"id": t.id, "links": t.links, "chi2": _num(t.chi2), "p_value": _num(t.p_value),
+         "moved": t.moved, "move_m": _num(t.move_m) if t.moved else None,
+         "worst_link": t.worst_link, "worst_residual_m": _num(t.worst_residual_m)}
+        for t in report.tests]}
     report.files["result"] = out / "result.json"
     write_json(report.files["result"], doc)
     return report
+
+
+def _num(v) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
 
 
 def _updated(res, ids, pos, cov):
