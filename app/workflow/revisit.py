@@ -146,7 +146,7 @@ def check(site_path, result_path, out_dir, store, *, speed: float = 2.0,
     pos = np.array([res.position(a) for a in ids])
     cov = res.anchor_cov_m2
     first = rv.moved_anchors(ids, pos, cov, links, alpha=0.0)[1]  # all links, nobody flagged
-    moved, _ = rv.moved_anchors(ids, pos, cov, links)
+    moved, after = rv.moved_anchors(ids, pos, cov, links)  # unmoved: without the moved' links
     held = [k for k in range(len(ids)) if k not in moved]
     new_pos, new_cov = pos.copy(), cov.copy()
     for k in moved:
@@ -157,7 +157,8 @@ def check(site_path, result_path, out_dir, store, *, speed: float = 2.0,
         new_cov[:, b] = 0.0
         new_cov[b, b] = c
     for k, a in enumerate(ids):
-        n, c2, p, other, e = first.get(k, (0, math.nan, math.nan, k, math.nan))
+        n, c2, p, other, e = (first if k in moved else after).get(
+            k, (0, math.nan, math.nan, k, math.nan))
         m = k in moved
         report.tests.append(rv.AnchorTest(
             a, n, c2, p, m, float(np.linalg.norm(new_pos[k] - pos[k])) if m else math.nan,
