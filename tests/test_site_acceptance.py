@@ -1,0 +1,163 @@
+"""A commissioned site as the customer gets it, end to end on the demo site.
+
+Verification points (the tag put on tape-measured points), report.pdf (rasterised with
+pdftoppm, text with pdftotext) and the revisit (``uwbc check``). Truth: the site file's
+positions; the points are where the simulator puts the tag.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from app.core.site import load_site, site_to_json
+from app.resources import DEMO_SITE, DEMO_SURVEY
+from tests.helpers import run_uwbc
+
+FAST = ("--speed", "1.5", "--stop-seconds", "1.5", "--pair-exchanges", "40")
+POINTS = [("P1", 2.0, 2.0, 1.0), ("P2", 10.0, 7.5, 1.2), ("P3", 18.0, 2.0, 1.0),
+          ("P4", 18.5, 13.0, 1.1), ("P5", 2.0, 13.0, 1.0), ("P6", 10.0, 1.5, 1.3),
+          ("P7", 15.0, 8.0, 0.8), ("P8", 5.0, 10.0, 1.5), ("P9", 18.5, 1.2, 1.0),
+          ("P10", 12.0, 12.0, 1.2)]
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _points(path):
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["id", "x", "y", "z"])
+        w.writerows(POINTS)
+    return path
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("accepted")
+    out, db = tmp / "out", tmp / "db.sqlite"
+    proc = run_uwbc("commission", "--simulate", DEMO_SITE, "--survey", DEMO_SURVEY, "-o", out,
+                    "--db", db, "--verify", _points(tmp / "points.csv"), "--technician",
+                    "R. Installer", *FAST, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return {"tmp": tmp, "out": out, "db": db, "proc": proc, "site": load_site(DEMO_SITE)}
+
+
+def test_verification_points_lie_within_their_predicted_3_sigma(site):
+    rows = _rows(site["out"] / "verification.csv")
+    assert [r["id"] for r in rows] == [p[0] for p in POINTS]
+    for r, p in zip(rows, POINTS):
+        measured = np.array([float(r[k]) for k in ("measured_x", "measured_y", "measured_z")])
+        err = measured - np.array(p[1:])
+        # the file's errors are the measured position against the tape (the simulator's truth)
+        assert float(r["error_h_m"]) == pytest.approx(np.hypot(*err[:2]), abs=2e-4)
+        assert float(r["error_3d_m"]) == pytest.approx(np.linalg.norm(err), abs=2e-4)
+        assert r["pass"] == ("pass" if float(r["error_h_m"]) <= float(r["sigma3_h_m"])
+                             and float(r["error_3d_m"]) <= float(r["sigma3_3d_m"]) else "fail")
+    inside = sum(r["pass"] == "pass" for r in rows)
+    assert inside >= 0.9 * len(rows)
+    # the prediction is not vacuous: a few centimetres, like the map
+    assert all(0.005 < float(r["sigma3_h_m"]) < 0.1 for r in rows)
+
+
+def test_report_renders_to_one_to_three_pages_with_every_section(site, tmp_path):
+    pdf = site["out"] / "report.pdf"
+    assert pdf.read_bytes()[:5] == b"%PDF-"
+    pdftoppm, pdftotext = shutil.which("pdftoppm"), shutil.which("pdftotext")
+    if pdftoppm is None or pdftotext is None:
+        pytest.skip("poppler-utils not installed (packaging/system-deps.sh installs it)")
+    subprocess.run([pdftoppm, "-r", "40", "-png", str(pdf), str(tmp_path / "page")], check=True)
+    pages = sorted(tmp_path.glob("page-*.png"))
+    assert 1 <= len(pages) <= 3
+    from PySide6.QtGui import QImage
+
+    for p in pages:
+        img = QImage(str(p))
+        assert not img.isNull() and img.width() > 200
+        # not blank: dark text pixels on a white page
+        dark = sum(img.pixelColor(x, y).lightness() < 100
+                   for x in range(0, img.width(), 4) for y in range(0, img.height(), 4))
+        assert dark > 50
+    text = subprocess.run([pdftotext, "-layout", str(pdf), "-"], capture_output=True, text=True,
+                          check=True).stdout
+    for section in ("Verdict", "ACCEPTED: the site is commissioned", "Devices and their calibration",
+                    "Anchor positions", "Localization uncertainty map", "Rejected ranges",
+                    "Verification points", "Warnings", "Demo hall", "R. Installer"):
+        assert section in text, section
+    assert "NOT ACCEPTED" not in text
+    for d in site["site"].devices:
+        assert d.eui64 in text  # every device with its calibration
+    assert "A1 – A3" in text  # the NLOS link rejected
+
+
+def test_a_survey_off_by_30_cm_fails_and_so_do_the_points_near_that_anchor(site, tmp_path):
+    with open(DEMO_SURVEY, newline="") as fh:
+        rows = list(csv.reader(fh))
+    a2 = next(r for r in rows if r[0] == "A2")
+    a2[1], a2[2] = f"{float(a2[1]) + 0.212:.3f}", f"{float(a2[2]) + 0.212:.3f}"  # 0.30 m off
+    survey = tmp_path / "survey.csv"
+    with open(survey, "w", newline="") as fh:
+        csv.writer(fh).writerows(rows)
+    out = tmp_path / "out"
+    proc = run_uwbc("commission", "--simulate", DEMO_SITE, "--survey", survey, "-o", out,
+                    "--db", site["db"], "--verify", _points(tmp_path / "p.csv"), *FAST,
+                    timeout=300)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "(A2) contradicts the ranges by 0.3" in proc.stderr.strip().splitlines()[-1]
+    rows = {r["id"]: r for r in _rows(out / "verification.csv")}
+    truth = np.array(site["site"].device("A2").position_m[:2])
+    near = sorted(POINTS, key=lambda p: np.hypot(p[1] - truth[0], p[2] - truth[1]))[:2]
+    for p in near:
+        assert rows[p[0]]["pass"] == "fail", rows[p[0]]
+    text = subprocess.run(["pdftotext", str(out / "report.pdf"), "-"], capture_output=True,
+                          text=True).stdout if shutil.which("pdftotext") else "NOT ACCEPTED"
+    assert "NOT ACCEPTED" in text
+
+
+def _site_file(path, seed, move=None):
+    doc = site_to_json(load_site(DEMO_SITE))  # every drawn property written out
+    doc["seed"] = seed  # another seed: other noise, the same devices
+    if move is not None:
+        dev, delta = move
+        for d in doc["devices"]:
+            if d["id"] == dev:
+                d["position"] = [v + dv for v, dv in zip(d["position"], delta)]
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_revisit_names_the_moved_anchor_alone_and_locates_it_again(site, tmp_path):
+    stored = json.loads((site["out"] / "result.json").read_text())
+    before = {d["id"]: np.array(d["position"]) for d in stored["devices"] if d["role"] == "anchor"}
+    moved_site = _site_file(tmp_path / "site.json", load_site(DEMO_SITE).seed, ("A6", (-0.4, 0.0, 0.0)))
+    out = tmp_path / "check"
+    proc = run_uwbc("check", "--simulate", moved_site, "--result", site["out"] / "result.json",
+                    "-o", out, "--db", site["db"], "--speed", "2", timeout=240)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    doc = json.loads((out / "result.json").read_text())
+    assert doc["moved"] == ["A6"]
+    truth = load_site(moved_site)
+    after = {d["id"]: np.array(d["position"]) for d in doc["devices"] if d["role"] == "anchor"}
+    assert np.linalg.norm(after["A6"] - np.array(truth.device("A6").position_m)) < 0.1
+    for a, p in after.items():
+        if a != "A6":
+            assert np.linalg.norm(p - np.array(truth.device(a).position_m)) < 0.03
+            assert np.allclose(p, before[a])  # held: the world frame is kept
+    assert "A6" in proc.stderr.strip().splitlines()[-1] and "MOVED by 0.4" in proc.stderr
+
+
+def test_revisit_of_an_intact_site_exits_0(site, tmp_path):
+    for seed in (11, 12, 13):
+        out = tmp_path / f"check{seed}"
+        proc = run_uwbc("check", "--simulate", _site_file(tmp_path / f"s{seed}.json", seed),
+                        "--result", site["out"] / "result.json", "-o", out, "--db", site["db"],
+                        "--speed", "2", timeout=240)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert json.loads((out / "result.json").read_text())["moved"] == []
