@@ -31,6 +31,8 @@ MIN_RANGES_PER_LINK = 10
 MIN_ANCHORS = 4
 #: An anchor needs ranges to this many other devices to be located.
 MIN_PARTNERS = 3
+#: Share of verification points that must lie within their predicted 3-sigma.
+MIN_VERIFIED_SHARE = 0.9
 
 
 class PageId(IntEnum):
@@ -42,7 +44,8 @@ class PageId(IntEnum):
     TOPOLOGY = 3
     SURVEY = 4
     UNCERTAINTY = 5
-    EXPORT = 6
+    VERIFY = 6
+    EXPORT = 7
 
 
 TITLES = {
@@ -52,6 +55,7 @@ TITLES = {
     PageId.TOPOLOGY: "Topology discovery",
     PageId.SURVEY: "Surveyed anchors",
     PageId.UNCERTAINTY: "Localization uncertainty",
+    PageId.VERIFY: "Verification points",
     PageId.EXPORT: "Export",
 }
 
@@ -153,6 +157,12 @@ class Session:
     #: The survey judged against the ranges (app.core.acceptance) for the newest result.
     acceptance: Acceptance | None = None
     exported: tuple[str, ...] = ()
+    #: Verification points: (id, passed) of each point measured (None: not measured).
+    verification: tuple[tuple[str, bool], ...] | None = None
+    #: The technician chose to go on without verification points ...
+    skip_verification: bool = False
+    #: ... or to go on although too many points lie outside their predicted 3-sigma.
+    accept_failed_verification: bool = False
 
     def device(self, device_id: str) -> DeviceStatus | None:
         for d in self.devices:
@@ -356,6 +366,28 @@ class Flow:
                             f"the {self.max_sigma3_m:.3f} m asked for: add an anchor where the "
                             "map is brightest, or record more tag stops")
         return Verdict.of([], warnings)
+
+    def _check_verify(self, s: Session) -> Verdict:
+        v = s.verification
+        if v is None:
+            if s.skip_verification:
+                return Verdict.of([], ["no verification points: the accuracy is predicted, not "
+                                       "measured"])
+            return Verdict.of(["put the tag on the tape-measured verification points (or choose "
+                               "to go on without)"], [])
+        if not v:
+            return Verdict.of(["no verification point was measured"], [])
+        ok = sum(1 for _, passed in v if passed)
+        failed = [p for p, passed in v if not passed]
+        line = (f"{ok} of {len(v)} verification points within their predicted 3-sigma")
+        if ok < MIN_VERIFIED_SHARE * len(v):
+            text = (f"{line}, fewer than {100 * MIN_VERIFIED_SHARE:.0f} %: the site is not "
+                    f"accepted (outside: {_names(failed)}); check the survey and the anchors near "
+                    "those points")
+            if s.accept_failed_verification:
+                return Verdict.of([], [text])
+            return Verdict.of([text], [])
+        return Verdict.of([], [line] + ([f"outside: {_names(failed)}"] if failed else []))
 
     def _check_export(self, s: Session) -> Verdict:
         if not s.exported:

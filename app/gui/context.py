@@ -107,6 +107,8 @@ class Commissioning(QObject):
         self.pairs: list = []
         self.delays = None
         self.survey_check = None
+        #: Verification points measured on the verify page (app.workflow.verify.PointCheck).
+        self.verification: list | None = None
         self.topology: SolveOutcome | None = None
         self.aligned: SolveOutcome | None = None
         self.export_dir: Path | None = None

@@ -12,6 +12,7 @@ from PySide6.QtWidgets import (QCheckBox, QFileDialog, QGridLayout, QHBoxLayout,
 from app.core.flow import PageId
 from app.errors import UwbcError
 from app.gui.heatmap_image import render_png
+from app.gui.report import export_extras
 from app.gui.widgets import FlowPage
 from app.workflow import devicecal as dc
 from app.workflow import exports
@@ -81,7 +82,10 @@ class ExportPage(FlowPage):
             folder.mkdir(parents=True, exist_ok=True)
             files = exports.write_all(folder, out.result, out.map, data=out.data, renderer=render_png,
                                       pairs=ctx.pairs, delays=ctx.delays,
-                                      calibrations=ctx.session.calibrations, which=which)
+                                      calibrations=ctx.session.calibrations, which=which,
+                                      extra={"acceptance": ctx.session.acceptance.to_dict()}
+                                      if ctx.session.acceptance is not None else None)
+            files.update(export_extras(ctx, folder, files))  # verification.csv, report.pdf
             if ctx.site is not None:
                 exports.save_to_store(ctx.store, ctx.site, out.result, ctx.survey_check,
                                       ctx.session.devices, ctx.session_id)

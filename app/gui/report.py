@@ -123,3 +123,27 @@ def write_pdf(path, c) -> int:
     del writer  # the file is complete once the writer is gone
     log.info("report: %s, %d page(s)", path, pages)
     return pages
+
+
+def export_extras(ctx, folder: Path, files: dict) -> dict:
+    """The wizard's export: verification.csv (when points were measured) and report.pdf.
+
+    ``files`` are those the export already wrote (the heatmap PNG goes into the report).
+    """
+    from app.workflow import report, verify
+
+    out = ctx.aligned
+    extra = {}
+    if ctx.verification:
+        extra["verification"] = Path(folder) / "verification.csv"
+        verify.write_csv_file(extra["verification"], ctx.verification)
+    png = files.get("heatmap_png")
+    content = report.content(site=ctx.session.site or "site", technician=getattr(ctx, "technician", ""),
+                             result=out.result, heatmap=out.map, devices=ctx.session.devices,
+                             calibrations=ctx.session.calibrations,
+                             acceptance=ctx.session.acceptance, verification=ctx.verification,
+                             warnings=list(out.result.warnings), heatmap_png=png,
+                             floor_plan=getattr(ctx, "floor_plan_path", None))
+    extra["report"] = Path(folder) / "report.pdf"
+    write_pdf(extra["report"], content)
+    return extra

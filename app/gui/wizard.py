@@ -20,6 +20,7 @@ from app.gui.export_page import ExportPage
 from app.gui.survey_page import SurveyPage
 from app.gui.topology_page import TopologyPage
 from app.gui.uncertainty_page import UncertaintyPage
+from app.gui.verify_page import VerifyPage
 from app.gui.welcome_page import WelcomePage
 
 log = logging.getLogger(__name__)
@@ -27,7 +28,7 @@ log = logging.getLogger(__name__)
 PAGES = {
     PageId.WELCOME: WelcomePage, PageId.CONNECT: ConnectPage, PageId.DEVICE_CAL: DeviceCalPage,
     PageId.TOPOLOGY: TopologyPage, PageId.SURVEY: SurveyPage,
-    PageId.UNCERTAINTY: UncertaintyPage, PageId.EXPORT: ExportPage,
+    PageId.UNCERTAINTY: UncertaintyPage, PageId.VERIFY: VerifyPage, PageId.EXPORT: ExportPage,
 }
 
 

@@ -18,7 +18,8 @@ from typing import Callable
 
 import numpy as np
 
-from app.core.flow import MIN_ANCHORS_PER_STOP, MIN_RANGES_PER_LINK, Flow, PageId, Session, Verdict
+from app.core.flow import (MIN_ANCHORS_PER_STOP, MIN_RANGES_PER_LINK, MIN_VERIFIED_SHARE, Flow,
+                           PageId, Session, Verdict)
 from app.core.site import load_site
 from app.errors import InputError, LinkError, QualityError
 from app.workflow import devicecal as dc
@@ -404,6 +405,11 @@ def commission(site_path, survey_path, out_dir, store, options: CommissionOption
         run.close()
     report = run.report
     accept.require(report.acceptance, f"results written to {out}")
+    if report.verification is not None:
+        ok = sum(c.passed for c in report.verification)
+        if ok < MIN_VERIFIED_SHARE * len(report.verification):
+            raise QualityError(f"{verify.summary(report.verification)}: fewer than "
+                               f"{100 * MIN_VERIFIED_SHARE:.0f} % (results written to {out})")
     worst = report.map.worst_sigma3_m
     if opts.max_sigma3_m is not None and not (worst <= opts.max_sigma3_m):
         raise QualityError(f"the worst covered 3-sigma error is {worst:.3f} m, above --max-sigma3 "

@@ -15,8 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-#: Share of verification points that must lie within their predicted 3-sigma.
-MIN_VERIFIED_SHARE = 0.9
+from app.core.flow import MIN_VERIFIED_SHARE
 
 
 @dataclass(frozen=True)

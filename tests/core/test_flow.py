@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from app.core.acceptance import Acceptance
 from app.core.flow import (MIN_RANGES_PER_LINK, DeviceCal, DeviceStatus, Flow, PageId,
                            ResultStatus, Session, StopStatus, SurveyStatus, device_findings)
 
@@ -36,6 +37,8 @@ def _ready_session() -> Session:
     s.anchor_links = {a: tuple(b for b in ids if b != a) for a in ids}
     s.survey = SurveyStatus(full=("A1", "A2", "A3", "A4"))
     s.result = ResultStatus(True, "ok", True, anchors=8, worst_sigma3_m=0.08)
+    s.acceptance = Acceptance(True)
+    s.verification = tuple((f"P{k}", True) for k in range(10))
     s.exported = ("anchors.csv",)
     return s
 
@@ -46,7 +49,7 @@ def test_order_is_the_papers_procedure_and_ends():
     while (nxt := flow.next_page(pages[-1])) is not None:
         pages.append(nxt)
     assert pages == [PageId.WELCOME, PageId.CONNECT, PageId.DEVICE_CAL, PageId.TOPOLOGY,
-                     PageId.SURVEY, PageId.UNCERTAINTY, PageId.EXPORT]
+                     PageId.SURVEY, PageId.UNCERTAINTY, PageId.VERIFY, PageId.EXPORT]
 
 
 def test_a_complete_session_passes_every_step():
@@ -188,6 +191,33 @@ def test_uncertainty_needs_a_successful_aligned_solve():
     assert v.ok and any("2 range(s) rejected" in w for w in v.warnings)
     assert any("0.200 m, above the 0.100 m" in w for w in v.warnings)
     assert not any("above" in w for w in Flow(max_sigma3_m=0.3).check(PageId.UNCERTAINTY, s).warnings)
+
+
+def test_a_survey_that_contradicts_the_ranges_blocks_the_uncertainty_step():
+    s = _ready_session()
+    s.acceptance = None
+    v = Flow().check(PageId.UNCERTAINTY, s)
+    assert not v.ok and "being checked" in v.blockers[0]
+    s.acceptance = Acceptance(False, messages=("rows 1 (A1) and 3 (A3) look swapped",))
+    v = Flow().check(PageId.UNCERTAINTY, s)
+    assert not v.ok and "rows 1 (A1) and 3 (A3) look swapped" in v.blockers
+
+
+def test_verification_needs_points_inside_their_3_sigma_or_a_decision():
+    s = _ready_session()
+    s.verification = None
+    assert not Flow().check(PageId.VERIFY, s).ok
+    s.skip_verification = True
+    v = Flow().check(PageId.VERIFY, s)
+    assert v.ok and "predicted, not measured" in v.warnings[0]
+    s.verification = tuple((f"P{k}", k >= 2) for k in range(10))  # 8 of 10
+    v = Flow().check(PageId.VERIFY, s)
+    assert not v.ok and "P0, P1" in v.blockers[0] and "not accepted" in v.blockers[0]
+    s.accept_failed_verification = True
+    assert Flow().check(PageId.VERIFY, s).ok
+    s.verification = tuple((f"P{k}", k >= 1) for k in range(10))  # 9 of 10
+    s.accept_failed_verification = False
+    assert Flow().check(PageId.VERIFY, s).ok
 
 
 def test_export_is_done_when_something_was_exported():
