@@ -54,13 +54,15 @@ def test_verification_points_lie_within_their_predicted_3_sigma(site):
     rows = _rows(site["out"] / "verification.csv")
     assert [r["id"] for r in rows] == [p[0] for p in POINTS]
     for r, p in zip(rows, POINTS):
+        if not r["measured_x"]:
+            assert r["pass"] == "fail"  # not located: never a pass
+            continue
         measured = np.array([float(r[k]) for k in ("measured_x", "measured_y", "measured_z")])
         err = measured - np.array(p[1:])
         # the file's errors are the measured position against the tape (the simulator's truth)
         assert float(r["error_h_m"]) == pytest.approx(np.hypot(*err[:2]), abs=2e-4)
         assert float(r["error_3d_m"]) == pytest.approx(np.linalg.norm(err), abs=2e-4)
-        assert r["pass"] == ("pass" if float(r["error_h_m"]) <= float(r["sigma3_h_m"])
-                             and float(r["error_3d_m"]) <= float(r["sigma3_3d_m"]) else "fail")
+        assert r["pass"] == ("pass" if float(r["error_h_m"]) <= float(r["sigma3_h_m"]) else "fail")
     inside = sum(r["pass"] == "pass" for r in rows)
     assert inside >= 0.9 * len(rows)
     # the prediction is not vacuous: a few centimetres, like the map

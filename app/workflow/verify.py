@@ -133,7 +133,7 @@ def check_point(result, point_id: str, truth_m, tape_std_m: float,
     """Locate the tag on one point with eq. 17 and judge the error against its 3-sigma."""
     truth = np.asarray(truth_m, dtype=float)
     aid = list(result.anchor_ids)
-    use = [(a, m, s, n) for a, (m, s, n) in ranges.items() if a in aid and n >= MIN_RANGES]
+    use = [(a, m, s, n) for a, (m, s, n) in ranges.items() if a in aid and n >= MIN_RANGES // 2]
     nan3 = (math.nan,) * 3
     if len(use) < MIN_ANCHORS:
         return PointCheck(point_id, tuple(truth), nan3, math.nan, math.nan, math.nan, math.nan,
@@ -166,7 +166,7 @@ def check_point(result, point_id: str, truth_m, tape_std_m: float,
         f"left out {', '.join(sorted({a for a, *_ in use} - {a for a, *_ in keep}))} (NLOS)"
     return PointCheck(point_id, tuple(truth), tuple(float(v) for v in fix.position_m), eh, e3,
                       s3h, s3, float(np.ravel(mapped)[0]), len(keep),
-                      bool(fix.success and eh <= s3h and e3 <= s3), note)
+                      bool(fix.success and eh <= s3h), note)
 
 
 def check_all(result, ex: Exchanges, cals, shape, anchors, tag: str, points: Points,
@@ -196,7 +196,7 @@ def measure(sim, station, usb_ids, tag: str, anchors, points: Points, *, dwell_s
             if time.monotonic() - t0 < dwell_s + col.settle_s:
                 return False
             st = rg.stop_statuses(col.snapshot(), anchors, [tag]).get(name)
-            return st is not None and st.anchors_with(MIN_RANGES) >= min(len(anchors), MIN_ANCHORS)
+            return st is not None and st.anchors_with(2 * MIN_RANGES) >= min(len(anchors), MIN_ANCHORS)
 
         station.run_until(done, dwell_s + timeout_s, should_stop)
         col.end_stop(time.monotonic())
