@@ -3,9 +3,11 @@
 The technician tape-measures a few points on the floor (``id,x,y,z[,std_m]`` in metres),
 puts the tag on each, and the commissioning locates it from its ranges to the anchors with
 the anchors' own uncertainty (paper eq. 17, app.core.localize). Each point's horizontal
-and 3-D error against the tape is compared with the 3-sigma the commissioning predicts
-there for that measurement (eq. 17's covariance: the anchors' uncertainty and the averaged
-ranges' sigma, plus the tape's own std); ``verification.csv`` lists them with pass/fail.
+error against the tape (the quantity the map shows) is compared with the horizontal
+3-sigma the commissioning predicts there for that measurement (eq. 17's covariance: the
+anchors' uncertainty and the averaged ranges' sigma, plus the tape's own std): pass or
+fail. The 3-D error and 3-sigma are listed too (heights are the least certain coordinate
+when the anchors share a height); ``verification.csv`` lists every point.
 The map's value at the point (eq. 18, one new range) is given alongside.
 """
 
