@@ -97,6 +97,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="verification points id,x,y,z[,std_m] (tape-measured, metres): the tag "
                    "is put on each after the solve and located; verification.csv compares the "
                    "error with the predicted 3-sigma there")
+    p.add_argument("--floor-plan", metavar="PLAN.json",
+                   help="floor-plan placement: {\"image\": \"hall.png\", \"points\": [two points "
+                   "{\"pixel\": [u, v], \"x\": .., \"y\": ..} or {\"pixel\": [u, v], \"anchor\": "
+                   "\"A1\"}]}; drawn under heatmap.png and in report.pdf")
     p.add_argument("--technician", metavar="NAME", help="who commissions the site (for report.pdf)")
     p.add_argument("--timeout", type=_positive, default=60.0, metavar="S",
                    help="give up on a pair or a stop after S seconds without enough data (default 60)")
@@ -126,21 +130,30 @@ def run(args: argparse.Namespace) -> int:
         print(f"uwbc commission: [{time.monotonic() - t0:6.1f} s] {head} {text}", file=sys.stderr,
               flush=True)
 
+    plan = None
+
     def renderer(path, grid, ellipses, relative=False):
         if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
         from app.gui.heatmap_image import render_png  # Qt only for the picture
 
-        render_png(path, grid, ellipses, relative=relative)
+        render_png(path, grid, ellipses, relative=relative, plan=plan)
 
     def reporter(path, content):
         if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+        from dataclasses import replace
+
         from app.gui.report import write_pdf  # Qt only for the PDF
 
-        write_pdf(path, content)
+        write_pdf(path, replace(content, floor_plan=plan.image) if plan is not None else content)
 
-    check_inputs(args.simulate, args.survey, args.output, opts)  # bad input: before the database
+    _, check, _ = check_inputs(args.simulate, args.survey, args.output, opts)  # bad input first
+    if args.floor_plan:
+        from app.core.floorplan import load
+
+        sv = check.survey
+        plan = load(args.floor_plan, {d: p for d, p in zip(sv.ids, sv.xyz_m)})
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         store = CalibrationStore(Path(args.db) if args.db else default_db_path())

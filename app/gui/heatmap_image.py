@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 from PySide6.QtCore import QPointF, QRectF, Qt
-from PySide6.QtGui import QBrush, QColor, QFont, QGuiApplication, QImage, QPainter, QPen
+from PySide6.QtGui import (QBrush, QColor, QFont, QGuiApplication, QImage, QPainter, QPen,
+                           QTransform)
 
 from app.errors import InputError
 
@@ -52,8 +53,26 @@ def _nice_ticks(lo: float, hi: float, target: int = 6) -> list[float]:
     return ticks
 
 
-def render_png(path, grid, ellipses, relative: bool = False, width_px: int = 1100) -> None:
-    """Draw ``grid`` (app.core.heatmap.HeatmapGrid) and anchor ``ellipses`` into ``path``."""
+def _draw_plan(p: QPainter, plan, clip: QRectF, left, top, x0, y1, scale) -> None:
+    """The floor plan's pixels through its placement onto the map's pixels."""
+    img = QImage(str(plan.image))
+    if img.isNull():
+        raise InputError(f"{plan.image}: cannot read the floor-plan image (PNG or JPEG)")
+    a = plan.affine_m
+    # map pixel = (left + (x - x0) s, top + (y1 - y) s), (x, y) = A (u, v) + b
+    t = QTransform(a[0, 0] * scale, -a[1, 0] * scale, a[0, 1] * scale, -a[1, 1] * scale,
+                   left + (a[0, 2] - x0) * scale, top + (y1 - a[1, 2]) * scale)
+    p.save()
+    p.setClipRect(clip)
+    p.setTransform(t)
+    p.drawImage(0, 0, img)
+    p.restore()
+
+
+def render_png(path, grid, ellipses, relative: bool = False, width_px: int = 1100,
+               plan=None) -> None:
+    """Draw ``grid`` (app.core.heatmap.HeatmapGrid) and anchor ``ellipses`` into ``path``;
+    ``plan`` (app.core.floorplan.FloorPlan) is drawn under a translucent map."""
     _ensure_app()
     s3 = grid.sigma3_m
     ny, nx = s3.shape
@@ -89,7 +108,11 @@ def render_png(path, grid, ellipses, relative: bool = False, width_px: int = 110
 
     p = QPainter(img)
     p.setRenderHint(QPainter.RenderHint.Antialiasing, True)
+    if plan is not None:
+        _draw_plan(p, plan, QRectF(left, top, plot_w, plot_h), left, top, x0, y1, scale)
+        p.setOpacity(0.55)
     p.drawImage(QRectF(left, top, plot_w, plot_h), cells)
+    p.setOpacity(1.0)
     font = QFont("DejaVu Sans", 10)
     p.setFont(font)
     p.setPen(QPen(QColor(0, 0, 0), 1))
