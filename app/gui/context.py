@@ -109,6 +109,9 @@ class Commissioning(QObject):
         self.survey_check = None
         #: Verification points measured on the verify page (app.workflow.verify.PointCheck).
         self.verification: list | None = None
+        #: A placed floor plan (app.core.floorplan.FloorPlan) and its image, for the report.
+        self.floor_plan = None
+        self.floor_plan_path: str | None = None
         self.topology: SolveOutcome | None = None
         self.aligned: SolveOutcome | None = None
         self.export_dir: Path | None = None

@@ -34,6 +34,16 @@ def colours(sigma3_m: np.ndarray, lo: float, hi: float) -> np.ndarray:
 class HeatmapView(QWidget):
     """Heatmap with anchors, ellipses and a colour bar (see module docstring)."""
 
+    def set_floor_plan(self, plan) -> None:
+        """Show a placed floor plan (app.core.floorplan) under a translucent map."""
+        from app.gui.floorplan_view import plan_item
+
+        if self.floor_plan is not None:
+            self.plot.removeItem(self.floor_plan)
+        self.floor_plan = plan_item(plan)
+        self.plot.addItem(self.floor_plan)
+        self.image.setOpacity(0.6)
+
     def __init__(self, parent=None) -> None:
         super().__init__(parent)
         self.plot = pg.PlotWidget()
@@ -52,6 +62,7 @@ class HeatmapView(QWidget):
                                           brush=pg.mkBrush(ANCHOR_COLOUR), symbol="t1")
         self.plot.addItem(self.anchors)
         self._labels: list[pg.TextItem] = []
+        self.floor_plan = None
         self.bar = pg.PlotWidget()
         self.bar.setFixedWidth(92)
         self.bar.setMouseEnabled(False, False)

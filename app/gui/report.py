@@ -138,6 +138,13 @@ def export_extras(ctx, folder: Path, files: dict) -> dict:
         extra["verification"] = Path(folder) / "verification.csv"
         verify.write_csv_file(extra["verification"], ctx.verification)
     png = files.get("heatmap_png")
+    if getattr(ctx, "floor_plan", None) is not None and out.map is not None:
+        from app.gui.heatmap_image import render_png
+
+        png = Path(folder) / "heatmap.png"  # the map on the floor plan
+        render_png(png, out.map.grid, list(out.map.ellipsoids), relative=out.result.relative,
+                   plan=ctx.floor_plan)
+        files["heatmap_png"] = png
     content = report.content(site=ctx.session.site or "site", technician=getattr(ctx, "technician", ""),
                              result=out.result, heatmap=out.map, devices=ctx.session.devices,
                              calibrations=ctx.session.calibrations,

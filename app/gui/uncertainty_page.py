@@ -61,6 +61,11 @@ class UncertaintyPage(FlowPage):
         self.resolve_button = QPushButton("Solve again now")
         self.resolve_button.clicked.connect(self.resolve)
         buttons.addWidget(self.resolve_button)
+        self.plan_button = QPushButton("Floor plan ...")
+        self.plan_button.setToolTip("a placement file: the image and two pixels with their "
+                                    "coordinates or surveyed anchors (docs/commissioning.md)")
+        self.plan_button.clicked.connect(self._browse_plan)
+        buttons.addWidget(self.plan_button)
         self.more_button = QPushButton("Revisit the tag stops (simulated technician)")
         self.more_button.clicked.connect(self.revisit)
         self.more_button.setVisible(ctx.simulated)
@@ -76,6 +81,29 @@ class UncertaintyPage(FlowPage):
         ctx.solver.failed.connect(self._failed)
         ctx.solver.progressed.connect(self._progress)
         ctx.hands.finished.connect(self._moved)
+
+    def _browse_plan(self) -> None:
+        from PySide6.QtWidgets import QFileDialog
+
+        path, _ = QFileDialog.getOpenFileName(self, "Floor-plan placement", "", "JSON (*.json)")
+        if path:
+            self.load_floor_plan(path)
+
+    def load_floor_plan(self, path) -> None:
+        """Place the floor plan of a placement file under the map (and in the report)."""
+        from app.core.floorplan import load
+        from app.errors import UwbcError
+
+        sv = self.ctx.survey_check.survey if self.ctx.survey_check is not None else None
+        anchors = {d: p for d, p in zip(sv.ids, sv.xyz_m)} if sv is not None else {}
+        try:
+            plan = load(path, anchors)
+            self.heatmap.set_floor_plan(plan)
+        except UwbcError as exc:
+            self.status.setText(f"Floor plan: {exc}")
+            return
+        self.ctx.floor_plan = plan
+        self.ctx.floor_plan_path = plan.image
 
     def initializePage(self) -> None:
         self.active = True
