@@ -89,6 +89,7 @@ def test_report_renders_to_one_to_three_pages_with_every_section(site, tmp_path)
         assert dark > 10
     text = subprocess.run([pdftotext, "-layout", str(pdf), "-"], capture_output=True, text=True,
                           check=True).stdout
+    text = text.replace("\ufb01", "fi").replace("\ufb00", "ff").replace("\ufb02", "fl")  # ligatures
     for section in ("Verdict", "ACCEPTED: the site is commissioned", "Devices and their calibration",
                     "Anchor positions", "Localization uncertainty map", "Rejected ranges",
                     "Verification points", "Warnings", "Demo hall", "R. Installer"):

@@ -71,3 +71,4 @@ def test_the_plan_appears_under_the_map_where_its_coordinates_say(qapp, tmp_path
     view.set_floor_plan(plan)
     p = view.floor_plan.mapToParent(QPointF(110, 60))
     assert (p.x(), p.y()) == pytest.approx((5.5, 12.0))
+    view.stop()
