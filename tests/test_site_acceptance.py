@@ -164,3 +164,25 @@ def test_revisit_of_an_intact_site_exits_0(site, tmp_path):
                         "--speed", "2", timeout=240)
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert json.loads((out / "result.json").read_text())["moved"] == []
+
+
+def test_the_wizard_revisit_names_the_moved_anchor(site, tmp_path, qtbot):
+    from app.gui.app import build_wizard, make_app
+    from app.core.flow import PageId
+
+    make_app()
+    moved_site = _site_file(tmp_path / "site.json", 5, ("A3", (0.0, -0.4, 0.0)))
+    w = build_wizard(str(moved_site), str(site["db"]), speed=2.0)
+    qtbot.addWidget(w)
+    try:
+        panel = w.page_of(PageId.WELCOME).revisit
+        panel.start(str(site["out"] / "result.json"), str(tmp_path / "revisit"))
+        qtbot.waitUntil(lambda: panel.outcome is not None or "color:#b71c1c" in panel.report.text(),
+                        timeout=180000)
+        assert panel.outcome is not None, panel.report.text()
+        assert panel.outcome.moved == ["A3"]
+        assert "Moved: A3" in panel.report.text()
+        doc = json.loads((tmp_path / "revisit" / "result.json").read_text())
+        assert doc["moved"] == ["A3"]
+    finally:
+        w.shutdown()

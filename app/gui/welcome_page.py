@@ -61,4 +61,10 @@ class WelcomePage(FlowPage):
         db.setObjectName("small")
         db.setWordWrap(True)
         self.body.addWidget(db)
+        self.revisit = None
+        if site is not None:  # the revisit needs the site's devices (simulated here)
+            from app.gui.revisit_panel import RevisitPanel
+
+            self.revisit = RevisitPanel(ctx)
+            self.body.addWidget(self.revisit)
         self.body.addStretch(1)
