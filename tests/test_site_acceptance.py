@@ -97,7 +97,7 @@ def test_report_renders_to_one_to_three_pages_with_every_section(site, tmp_path)
     assert "NOT ACCEPTED" not in text
     for d in site["site"].devices:
         assert d.eui64 in text  # every device with its calibration
-    assert "A1 – A3" in text  # the NLOS link rejected
+    assert "A1 – A3" in text or "A3 – A1" in text  # the NLOS link rejected
 
 
 def test_a_survey_off_by_30_cm_fails_and_so_do_the_points_near_that_anchor(site, tmp_path):
