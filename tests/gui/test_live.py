@@ -122,6 +122,25 @@ def test_a_pulled_cable_is_shown_and_recovered(live, qtbot):
     qtbot.waitUntil(more_from_a2, timeout=WAIT_MS)
 
 
+def test_the_tag_on_verification_points(live, qtbot):
+    from app.gui.verify_page import autopilot_points
+
+    w = live["wizard"]
+    page = _go(w, qtbot, PageId.VERIFY)
+    assert not page.isComplete()  # points measured, or the decision to go on without
+    page.autopilot()
+    qtbot.waitUntil(lambda: w.ctx.verification is not None, timeout=WAIT_MS)
+    points = autopilot_points(live["site"])
+    checks = w.ctx.verification
+    assert [c.id for c in checks] == list(points.ids)
+    for c, truth in zip(checks, points.xyz_m):
+        err = np.array(c.measured_m) - truth  # against where the simulator put the tag
+        assert c.error_h_m == pytest.approx(float(np.hypot(*err[:2])), abs=1e-9)
+    assert sum(c.passed for c in checks) >= 0.9 * len(checks), [
+        (c.id, c.error_h_m, c.sigma3_h_m) for c in checks]
+    qtbot.waitUntil(page.isComplete, timeout=WAIT_MS)
+
+
 def test_export_writes_the_files_and_the_database(live, qtbot):
     w = live["wizard"]
     page = _go(w, qtbot, PageId.EXPORT)
@@ -136,8 +155,9 @@ def test_export_writes_the_files_and_the_database(live, qtbot):
     qtbot.waitUntil(lambda: {d for d, what, ok in acks if what == "write calibration" and ok}
                     == measured, timeout=WAIT_MS)
     for name in ("anchors.csv", "anchors.json", "anchors.yaml", "heatmap.csv", "heatmap.png",
-                 "result.json"):
+                 "result.json", "verification.csv", "report.pdf"):
         assert (out / name).stat().st_size > 0
+    assert (out / "report.pdf").read_bytes()[:5] == b"%PDF-"
     assert w.ctx.store.latest_commissioning(live["site"].name) is not None
 
 
