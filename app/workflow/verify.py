@@ -39,7 +39,8 @@ TAPE_STD_M = 0.005
 #: Anchors a point needs ranges to, each with at least this many ranges.
 MIN_ANCHORS = 4
 MIN_RANGES = 10
-#: A range whose normalised residual exceeds this is left out (NLOS), while 4 anchors remain.
+#: A range whose normalised residual exceeds this is left out (NLOS), while 4 anchors remain;
+#: the point then fails (its note names the anchor).
 REJECT_SIGMA = 4.0
 _ID = re.compile(r"^[A-Za-z0-9_.-]{1,32}$")
 CSV_COLUMNS = ("id", "x", "y", "z", "measured_x", "measured_y", "measured_z", "error_h_m",
@@ -164,11 +165,13 @@ def check_point(result, point_id: str, truth_m, tape_std_m: float,
     eh, e3 = float(np.hypot(e[0], e[1])), float(np.linalg.norm(e))
     mapped, _ = hm.localization_sigma3(anchors_m, result.anchor_cov_m2, sigma_one_m,
                                        truth[None, :])
-    note = "" if len(keep) == len(use) else \
-        f"left out {', '.join(sorted({a for a, *_ in use} - {a for a, *_ in keep}))} (NLOS)"
+    dropped = sorted({a for a, *_ in use} - {a for a, *_ in keep})
+    note = "" if not dropped else (f"the range to {', '.join(dropped)} contradicts the others "
+                                   "(NLOS, or the anchor is not where the result says)")
+    # a point that needed a range left out is not a pass, however small its error
     return PointCheck(point_id, tuple(truth), tuple(float(v) for v in fix.position_m), eh, e3,
                       s3h, s3, float(np.ravel(mapped)[0]), len(keep),
-                      bool(fix.success and eh <= s3h), note)
+                      bool(fix.success and eh <= s3h and not dropped), note)
 
 
 def check_all(result, ex: Exchanges, cals, shape, anchors, tag: str, points: Points,
