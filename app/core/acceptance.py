@@ -339,6 +339,8 @@ def assess(survey, relative, aligned=None, *, k: float = K_SIGMA,
     ranges without the survey; ``aligned`` the one with it (its chi2/dof and the survey
     cells it rejected count too).
     """
+    if relative is None:
+        return _aligned_only(aligned, max_chi2_dof)
     ids = [d for d in survey.ids if d in relative.ids]
     missing = [d for d in survey.ids if d not in relative.ids]
     rows = [survey.ids.index(d) for d in ids]
@@ -372,3 +374,20 @@ def assess(survey, relative, aligned=None, *, k: float = K_SIGMA,
     ok = v.ok and not messages
     return Acceptance(ok, v.rows, v.cause, tuple(messages), tuple(notes), chi2_dof, v.swapped,
                       v.unit, k)
+
+
+def _aligned_only(aligned, max_chi2_dof: float) -> Acceptance:
+    """Without a relative solve (the ranges alone leave the shape free): the aligned solve's
+    chi2/dof and rejected survey cells only."""
+    note = ("the ranges alone do not fix the anchors' shape: the survey was checked by the "
+            "aligned solve only")
+    if aligned is None:
+        return Acceptance(False, messages=("neither solve could be computed", note))
+    messages = [f"the solve rejected the surveyed {o.coord} of {o.from_id} "
+                f"({o.residual_m:+.3f} m, {o.normalised:+.1f} sigma)"
+                for o in aligned.outliers if o.coord is not None]
+    chi2_dof = float(aligned.chi2 / aligned.dof) if aligned.dof > 0 else float("nan")
+    if not chi2_dof <= max_chi2_dof:
+        messages.append(f"chi2/dof of the aligned solve is {chi2_dof:.1f} (at most "
+                        f"{max_chi2_dof:g}): the survey and the ranges do not fit together")
+    return Acceptance(not messages, messages=tuple(messages), notes=(note,), chi2_dof=chi2_dof)

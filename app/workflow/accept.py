@@ -40,7 +40,11 @@ def solve_and_accept(data: RangeData, survey: Survey, *, sigma_uwb_m: float | No
     except CalibrationError as exc:
         aligned, error = None, str(exc)
     if relative is None:
-        relative = solver.solve(data, None, sigma_uwb_m=sigma_uwb_m, should_stop=should_stop)
+        try:
+            relative = solver.solve(data, None, sigma_uwb_m=sigma_uwb_m, should_stop=should_stop)
+        except CalibrationError as exc:  # the ranges alone do not fix the shape
+            log.info("relative solve: %s", exc)
+            relative = None
     verdict = assess(survey, relative, aligned)
     if error and verdict.ok:
         verdict = Acceptance(False, messages=(f"the solve with the survey failed: {error}",),

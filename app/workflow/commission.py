@@ -318,21 +318,11 @@ class _Run:
 
     def verify(self, res) -> None:
         """The tag on every verification point, located with the anchors' prior (eq. 17)."""
-        points = verify.read_points(self.opts.verify_path)
-        tag = self.tags[0]
-        ex = verify.measure(self.sim, self.station, [d.id for d in self.session.devices], tag,
-                            self.anchors, points, dwell_s=self.opts.stop_seconds / self.opts.speed,
-                            timeout_s=self.opts.timeout_s, should_stop=self.stop,
-                            say=lambda k, p: self.say(0.93, f"verification: tag {tag} on point "
-                                                      f"{p} ({k + 1} of {len(points.ids)})"))
-        checks = verify.check_all(res, ex, self.session.calibrations, self.shape, self.anchors,
-                                  tag, points, self.sigma_one)
-        self.report.verification = checks
-        for c in checks:
-            self.say(-1, f"{c.id:<8} error {c.error_h_m:.3f} m horizontal, {c.error_3d_m:.3f} m 3-D; "
-                     f"predicted 3-sigma {c.sigma3_h_m:.3f} / {c.sigma3_3d_m:.3f} m: "
-                     f"{'pass' if c.passed else 'FAIL'} {c.note}".rstrip())
-        self.say(0.95, verify.summary(checks))
+        o = self.opts
+        self.report.verification = verify.run_points(
+            verify.read_points(o.verify_path), res, self.sim, self.station, self.session,
+            self.anchors, self.tags[0], self.shape, self.sigma_one,
+            dwell_s=o.stop_seconds / o.speed, timeout_s=o.timeout_s, say=self.say, stop=self.stop)
 
     def close(self) -> None:
         st = self.station

@@ -208,6 +208,22 @@ def measure(sim, station, usb_ids, tag: str, anchors, points: Points, *, dwell_s
     return col.snapshot()
 
 
+def run_points(points: Points, result, sim, station, session, anchors, tag: str, shape,
+               sigma_one_m: float, *, dwell_s: float, timeout_s: float, say, stop) -> list[PointCheck]:
+    """``uwbc commission --verify``: measure every point and check it; progress via ``say``."""
+    ex = measure(sim, station, [d.id for d in session.devices], tag, anchors, points,
+                 dwell_s=dwell_s, timeout_s=timeout_s, should_stop=stop,
+                 say=lambda k, p: say(0.93, f"verification: tag {tag} on point {p} "
+                                            f"({k + 1} of {len(points.ids)})"))
+    checks = check_all(result, ex, session.calibrations, shape, anchors, tag, points, sigma_one_m)
+    for c in checks:
+        say(-1, f"{c.id:<8} error {c.error_h_m:.3f} m horizontal, {c.error_3d_m:.3f} m 3-D; "
+                f"predicted 3-sigma {c.sigma3_h_m:.3f} / {c.sigma3_3d_m:.3f} m: "
+                f"{'pass' if c.passed else 'FAIL'} {c.note}".rstrip())
+    say(0.95, summary(checks))
+    return checks
+
+
 def summary(checks: Sequence[PointCheck]) -> str:
     """``n of k points within their predicted 3-sigma`` and the worst error."""
     ok = sum(c.passed for c in checks)
