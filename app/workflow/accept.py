@@ -61,3 +61,16 @@ def require(verdict: Acceptance, where: str = "") -> None:
     """QualityError (exit 1) naming the rows unless the site is accepted."""
     if not verdict.ok:
         raise QualityError(summary(verdict) + (f" ({where})" if where else ""))
+
+
+def final_checks(report, where: str) -> None:
+    """``uwbc commission``'s verdict after writing: the survey against the ranges, then the
+    share of verification points inside their 3-sigma (QualityError, exit 1)."""
+    from app.core.flow import MIN_VERIFIED_SHARE
+    from app.workflow import verify
+
+    require(report.acceptance, where)
+    checks = report.verification
+    if checks is not None and sum(c.passed for c in checks) < MIN_VERIFIED_SHARE * len(checks):
+        raise QualityError(f"{verify.summary(checks)}: fewer than {100 * MIN_VERIFIED_SHARE:.0f} "
+                           f"% ({where})")

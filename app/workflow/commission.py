@@ -18,8 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from app.core.flow import (MIN_ANCHORS_PER_STOP, MIN_RANGES_PER_LINK, MIN_VERIFIED_SHARE, Flow,
-                           PageId, Session, Verdict)
+from app.core.flow import MIN_ANCHORS_PER_STOP, MIN_RANGES_PER_LINK, Flow, PageId, Session, Verdict
 from app.core.site import load_site
 from app.errors import InputError, LinkError, QualityError
 from app.workflow import devicecal as dc
@@ -302,19 +301,10 @@ class _Run:
             verify.write_csv_file(files["verification"], self.report.verification)
         if reporter is not None:
             files["report"] = self.out / "report.pdf"
-            reporter(files["report"], self.report_content(res, m, files.get("heatmap_png")))
+            reporter(files["report"], report.from_run(self, res, m, files.get("heatmap_png")))
         self.report.files = files
         s.exported = tuple(str(p) for p in files.values())
         say(1.0, f"{len(files)} files written to {self.out}")
-
-    def report_content(self, res, m, png):
-        """What report.pdf says (app.workflow.report)."""
-        s = self.session
-        return report.content(site=self.site.name, technician=self.opts.technician, result=res,
-                              heatmap=m, devices=s.devices, calibrations=s.calibrations,
-                              acceptance=s.acceptance, verification=self.report.verification,
-                              warnings=self.report.warnings, max_sigma3_m=self.opts.max_sigma3_m,
-                              heatmap_png=png)
 
     def verify(self, res) -> None:
         """The tag on every verification point, located with the anchors' prior (eq. 17)."""
@@ -394,12 +384,7 @@ def commission(site_path, survey_path, out_dir, store, options: CommissionOption
     finally:
         run.close()
     report = run.report
-    accept.require(report.acceptance, f"results written to {out}")
-    if report.verification is not None:
-        ok = sum(c.passed for c in report.verification)
-        if ok < MIN_VERIFIED_SHARE * len(report.verification):
-            raise QualityError(f"{verify.summary(report.verification)}: fewer than "
-                               f"{100 * MIN_VERIFIED_SHARE:.0f} % (results written to {out})")
+    accept.final_checks(report, f"results written to {out}")  # acceptance, verification
     worst = report.map.worst_sigma3_m
     if opts.max_sigma3_m is not None and not (worst <= opts.max_sigma3_m):
         raise QualityError(f"the worst covered 3-sigma error is {worst:.3f} m, above --max-sigma3 "

@@ -133,3 +133,13 @@ def content(*, site: str, technician: str, result, heatmap, devices=(), calibrat
                          warnings=tuple(dict.fromkeys(warnings)),
                          heatmap_png=None if heatmap_png is None else str(heatmap_png),
                          floor_plan=None if floor_plan is None else str(floor_plan))
+
+
+def from_run(run, result, heatmap, png) -> ReportContent:
+    """The report of one ``uwbc commission`` run (app.workflow.commission)."""
+    s = run.session
+    return content(site=run.site.name, technician=run.opts.technician, result=result,
+                   heatmap=heatmap, devices=s.devices, calibrations=s.calibrations,
+                   acceptance=s.acceptance, verification=run.report.verification,
+                   warnings=run.report.warnings, max_sigma3_m=run.opts.max_sigma3_m,
+                   heatmap_png=png)
