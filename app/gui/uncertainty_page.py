@@ -30,7 +30,8 @@ class UncertaintyPage(FlowPage):
     """Heatmap, elevation, outliers and warnings, re-solved as data arrives."""
 
     page_id = PageId.UNCERTAINTY
-    ok_text = "The site is commissioned: press Next to export."
+    ok_text = ("The site is commissioned (the survey agrees with the ranges): press Next to "
+               "check it on verification points.")
 
     def __init__(self, ctx, parent=None) -> None:
         super().__init__(ctx, parent)
