@@ -181,7 +181,7 @@ def _fit(rel: np.ndarray, sv: np.ndarray, tol: np.ndarray, use: np.ndarray) -> _
         src = rel * np.array([1.0, 1.0, mirror])
         r0, t0 = _kabsch(src[full], sv[full])
         mask = np.isfinite(sv) & use[:, None]
-        w = 1.0 / tol[:, None]
+        w = 1.0 / tol
 
         def res(p, src=src, mask=mask, w=w):
             placed = Rotation.from_rotvec(p[:3]).apply(src) + p[3:]
@@ -190,7 +190,7 @@ def _fit(rel: np.ndarray, sv: np.ndarray, tol: np.ndarray, use: np.ndarray) -> _
         p0 = np.concatenate([Rotation.from_matrix(r0).as_rotvec(), t0])
         sol = least_squares(res, p0, method="lm")
         placed = Rotation.from_rotvec(sol.x[:3]).apply(src) + sol.x[3:]
-        e = np.where(np.isfinite(sv), (placed - np.nan_to_num(sv)) / tol[:, None], 0.0)
+        e = np.where(np.isfinite(sv), (placed - np.nan_to_num(sv)) / tol, 0.0)
         norm2 = (e ** 2).sum(1)
         cost = float(norm2[use].sum())
         if best is None or cost < best.cost:
@@ -234,13 +234,16 @@ def survey_vs_ranges(ids, xyz_m, std_m, relative_m, relative_sigma_m, *, lines=N
     ----------
     ids : (k,) surveyed anchor ids. xyz_m : (k, 3) surveyed [m], NaN not surveyed.
     std_m : (k,) survey sigma [m]. relative_m : (k, 3) the same anchors from the ranges alone
-        (any frame). relative_sigma_m : (k,) their position sigma [m] (one axis).
+        (any frame). relative_sigma_m : (k, 3) or (k,) their position sigma [m] per axis
+        (x and y alike, z apart: heights are the least certain).
     """
     ids = list(ids)
     sv = np.asarray(xyz_m, dtype=float).reshape(-1, 3)
     rel = np.asarray(relative_m, dtype=float).reshape(-1, 3)
     std = np.nan_to_num(np.asarray(std_m, dtype=float), nan=0.01)
-    tol = np.sqrt(std ** 2 + np.asarray(relative_sigma_m, dtype=float) ** 2 + FLOOR_M ** 2)
+    rs = np.asarray(relative_sigma_m, dtype=float)
+    rs = np.repeat(rs.reshape(-1, 1), 3, axis=1) if rs.ndim == 1 else rs.reshape(-1, 3)
+    tol = np.sqrt(std[:, None] ** 2 + rs ** 2 + FLOOR_M ** 2)  # (k, 3) per coordinate
     lines = list(lines) if lines is not None else [0] * len(ids)
     fit = _robust(rel, sv, tol, k)
     if fit is None:
@@ -276,7 +279,7 @@ def survey_vs_ranges(ids, xyz_m, std_m, relative_m, relative_sigma_m, *, lines=N
     if not cause and len(rows) == 1:
         r = rows[0]
         cells = [c for c in range(3) if np.isfinite(r.offset_m[c])
-                 and abs(r.offset_m[c]) > k * tol[r.index]]
+                 and abs(r.offset_m[c]) > k * tol[r.index, c]]
         if len(cells) == 1:
             c = cells[0]
             cause = "typo"
@@ -345,15 +348,23 @@ def assess(survey, relative, aligned=None, *, k: float = K_SIGMA,
     missing = [d for d in survey.ids if d not in relative.ids]
     rows = [survey.ids.index(d) for d in ids]
     rel = np.array([relative.position(d) for d in ids]).reshape(-1, 3)
-    # one-axis sigma of each anchor from the ranges: gauge-free enough for a tolerance (the
-    # three anchors that fix the relative frame have none, so use the median of the others)
-    s = np.array([math.sqrt(max(np.trace(relative.marginal(d)) / 3.0, 0.0)) for d in ids])
-    pos = s[s > 0]
-    rel_sigma = np.full(len(ids), float(np.median(pos)) if pos.size else 0.0)
+    # per-axis sigma of the anchors from the ranges: gauge-free enough for a tolerance (the
+    # anchors that fix the relative frame have none, so the median of the others); x and y
+    # alike (the fit turns about z), z apart (heights are the least certain)
+    d3 = np.array([np.sqrt(np.clip(np.diag(relative.marginal(d)), 0, None)) for d in ids])
+    med = [float(np.median(c[c > 0])) if np.any(c > 0) else 0.0 for c in d3.T]
+    h = math.hypot(med[0], med[1]) / math.sqrt(2)
+    rel_sigma = np.tile([h, h, med[2]], (len(ids), 1))
     lines = survey.lines[rows] if survey.lines is not None else None
     v = survey_vs_ranges(ids, survey.xyz_m[rows], survey.std_m[rows], rel, rel_sigma,
                          lines=lines, k=k)
     messages, notes = list(v.messages), list(v.notes)
+    if relative.dof > 0 and not relative.chi2 / relative.dof <= max_chi2_dof:
+        # the ranges do not fit even without the survey: no row can be blamed with confidence
+        messages.insert(0, f"the ranges alone do not fit together (chi2/dof "
+                           f"{relative.chi2 / relative.dof:.1f} without the survey, at most "
+                           f"{max_chi2_dof:g}): the rows below may be innocent; record the tag "
+                           "stops again (a tag moved while recording?)")
     if missing:
         messages.append(f"{', '.join(missing)}: surveyed but not located from the ranges")
     chi2_dof = float("nan")
