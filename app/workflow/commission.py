@@ -191,6 +191,7 @@ class _Run:
         self.report.delays, self.report.pairs = result, recs
         if not recs:
             self.report.warnings.append(exports.pairs_note(recs))
+            self.say(-1, exports.pairs_note(recs))
         s.calibrations = dc.calibrations(s.devices, result, known, {}, "")
         _require(self.flow.check(PageId.DEVICE_CAL, s), "device calibration")
         n = dc.save(store, s.devices, s.calibrations, {}, clock_kind="", clock_reference="",
