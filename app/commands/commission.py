@@ -98,6 +98,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-sigma3", type=_positive, metavar="M",
                    help="quality check: exit 1 (after writing) if the heatmap's worst covered "
                    "3-sigma error exceeds M metres")
+    p.add_argument("--verify", metavar="POINTS.csv",
+                   help="verification points id,x,y,z[,std_m] (tape-measured, metres): the tag "
+                   "is put on each after the solve and located; verification.csv compares the "
+                   "error with the predicted 3-sigma there")
+    p.add_argument("--floor-plan", metavar="PLAN.json",
+                   help="floor-plan placement: {\"image\": \"hall.png\", \"points\": [two points "
+                   "{\"pixel\": [u, v], \"x\": .., \"y\": ..} or {\"pixel\": [u, v], \"anchor\": "
+                   "\"A1\"}]}; drawn under heatmap.png and in report.pdf")
+    p.add_argument("--technician", metavar="NAME", help="who commissions the site (for report.pdf)")
     p.add_argument("--timeout", type=_positive, default=60.0, metavar="S",
                    help="give up on a pair or a stop after S seconds without enough data (default 60)")
     p.set_defaults(func=run)
@@ -116,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
                              recalibrate=args.recalibrate, write_devices=args.write_devices,
                              reference_clock=args.reference_clock, sigma_uwb_m=args.sigma_uwb,
                              max_sigma3_m=args.max_sigma3, heatmap_step_m=args.heatmap_step,
-                             timeout_s=args.timeout, tag_height=args.tag_height)
+                             timeout_s=args.timeout, tag_height=args.tag_height,
+                             verify_path=args.verify, technician=args.technician or "")
     t0 = time.monotonic()
     stop = threading.Event()
 
@@ -125,14 +135,30 @@ def run(args: argparse.Namespace) -> int:
         print(f"uwbc commission: [{time.monotonic() - t0:6.1f} s] {head} {text}", file=sys.stderr,
               flush=True)
 
+    plan = None
+
     def renderer(path, grid, ellipses, relative=False):
         if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
         from app.gui.heatmap_image import render_png  # Qt only for the picture
 
-        render_png(path, grid, ellipses, relative=relative)
+        render_png(path, grid, ellipses, relative=relative, plan=plan)
 
-    check_inputs(args.simulate, args.survey, args.output, opts)  # bad input: before the database
+    def reporter(path, content):
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+        from dataclasses import replace
+
+        from app.gui.report import write_pdf  # Qt only for the PDF
+
+        write_pdf(path, replace(content, floor_plan=plan.image) if plan is not None else content)
+
+    _, check, _ = check_inputs(args.simulate, args.survey, args.output, opts)  # bad input first
+    if args.floor_plan:
+        from app.core.floorplan import load
+
+        sv = check.survey
+        plan = load(args.floor_plan, {d: p for d, p in zip(sv.ids, sv.xyz_m)})
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         store = CalibrationStore(Path(args.db) if args.db else default_db_path())
@@ -142,7 +168,8 @@ def run(args: argparse.Namespace) -> int:
         raise
     try:
         report = commission(args.simulate, args.survey, args.output, store, opts,
-                            progress=progress, should_stop=stop.is_set, renderer=renderer)
+                            progress=progress, should_stop=stop.is_set, renderer=renderer,
+                            reporter=reporter)
     finally:
         for s, h in previous.items():
             signal.signal(s, h)

@@ -52,6 +52,16 @@ def colour_scale(sigma3_m: np.ndarray) -> tuple[float, float, bool]:
 class HeatmapView(QWidget):
     """Heatmap with anchors, ellipses and a colour bar (see module docstring)."""
 
+    def set_floor_plan(self, plan) -> None:
+        """Show a placed floor plan (app.core.floorplan) under a translucent map."""
+        from app.gui.floorplan_view import plan_item
+
+        if self.floor_plan is not None:
+            self.plot.removeItem(self.floor_plan)
+        self.floor_plan = plan_item(plan)
+        self.plot.addItem(self.floor_plan)
+        self.image.setOpacity(0.6)
+
     def __init__(self, parent=None) -> None:
         super().__init__(parent)
         self.plot = pg.PlotWidget()
@@ -83,6 +93,7 @@ class HeatmapView(QWidget):
         self.anchor_labels = Labels(pi, "w", fill=pg.mkBrush(ANCHOR_COLOUR))
         self.stop_labels = Labels(pi, STOP_COLOUR, point_size=8, bold=False)
         self.scale_bar = EllipseScaleBar(pi)
+        self.floor_plan = None
         self.bar = pg.PlotWidget()
         self.bar.setFixedWidth(96)
         self.bar.setMouseEnabled(False, False)

@@ -22,7 +22,7 @@ from app.core.flow import MIN_ANCHORS_PER_STOP, MIN_RANGES_PER_LINK, Flow, PageI
 from app.core.site import load_site
 from app.errors import InputError, LinkError, QualityError
 from app.workflow import devicecal as dc
-from app.workflow import exports, solver
+from app.workflow import accept, exports, report, solver, verify
 from app.workflow import ranges as rg
 from app.workflow.collect import Collector
 from app.workflow.simsite import SimulatedSite
@@ -54,6 +54,10 @@ class CommissionOptions:
     tag_height: tuple[float, float] | None = None     # (m, std m): the tag on a tripod
     #: Seconds (host) to wait for a pair's or a stop's data before giving up.
     timeout_s: float = 60.0
+    #: Verification points CSV (id,x,y,z[,std_m]): the tag is put on each after the solve.
+    verify_path: str | None = None
+    #: Who commissioned the site (for the customer report).
+    technician: str = ""
 
 
 @dataclass
@@ -73,6 +77,8 @@ class CommissionReport:
     exchanges: int = 0
     lost: int = 0
     warnings: list[str] = field(default_factory=list)
+    acceptance: object = None
+    verification: list | None = None
 
 
 def _require(verdict: Verdict, what: str) -> None:
@@ -188,6 +194,9 @@ class _Run:
         if result is not None:
             self.report.warnings += list(result.warnings)
         self.report.delays, self.report.pairs = result, recs
+        if not recs:
+            self.report.warnings.append(exports.pairs_note(recs))
+            self.say(-1, exports.pairs_note(recs))
         s.calibrations = dc.calibrations(s.devices, result, known, {}, "")
         _require(self.flow.check(PageId.DEVICE_CAL, s), "device calibration")
         n = dc.save(store, s.devices, s.calibrations, {}, clock_kind="", clock_reference="",
@@ -258,32 +267,58 @@ class _Run:
                  f"{self.sigma_one:.3f} m{moving}); solving")
 
     # --- 4. geometric alignment, 5. uncertainty, 6. export ------------------------------------
-    def solve_and_export(self, renderer) -> None:
+    def solve_and_export(self, renderer, reporter=None) -> None:
         s, opts, say = self.session, self.opts, self.say
         s.survey = self.check.status
         _require(self.flow.check(PageId.SURVEY, s), "survey")
         sigma = opts.sigma_uwb_m if opts.sigma_uwb_m is not None else self.sigma_one
-        res = solver.solve(self.ranges, self.check.survey, sigma_uwb_m=sigma,
-                           progress=lambda f, t: say(0.8 + 0.1 * f, f"solve: {t}"),
-                           should_stop=self.stop, tag_height=opts.tag_height)
+        # acceptance gate: the survey against the ranges' own shape (app.workflow.accept)
+        acc = accept.solve_and_accept(self.ranges, self.check.survey, sigma_uwb_m=sigma,
+                                      progress=lambda f, t: say(0.8 + 0.1 * f, f"solve: {t}"),
+                                      should_stop=self.stop, tag_height=opts.tag_height)
+        s.acceptance = self.report.acceptance = acc.acceptance
+        res = acc.aligned
+        for note in acc.acceptance.notes:
+            say(-1, note)
+        if res is None or (not res.success and not acc.acceptance.ok):
+            raise QualityError(accept.summary(acc.acceptance))
         if not res.success:
             raise QualityError(f"the solve did not succeed: {res.message}")
         m = solver.heatmap(res, step_m=opts.heatmap_step_m)
         s.result = solver.status(res, True, m.worst_sigma3_m)
         self.report.result, self.report.map = res, m
         self.report.warnings += list(res.warnings)
-        _require(self.flow.check(PageId.UNCERTAINTY, s), "localization uncertainty")
+        if acc.acceptance.ok:
+            _require(self.flow.check(PageId.UNCERTAINTY, s), "localization uncertainty")
         say(0.92, f"solved: sigma_UWB {res.sigma_uwb_m:.3f} m, {s.result.outliers} outlier(s), "
             f"3-sigma {_nanmin(m.sigma3_m):.3f} .. {m.worst_sigma3_m:.3f} m over "
             f"{100 * m.covered:.0f} % of the floor")
+        if opts.verify_path is not None:
+            self.verify(res)
         files = exports.write_all(self.out, res, m, data=self.ranges, renderer=renderer,
                                   pairs=self.report.pairs, delays=self.report.delays,
-                                  calibrations=s.calibrations)
-        exports.save_to_store(self.store, self.site, res, self.check, s.devices,
-                              self.report.session_id)
+                                  calibrations=s.calibrations,
+                                  extra={"acceptance": acc.acceptance.to_dict()})
+        if acc.acceptance.ok:  # a rejected survey is not the site's commissioning
+            exports.save_to_store(self.store, self.site, res, self.check, s.devices,
+                                  self.report.session_id)
+        if self.report.verification is not None:
+            files["verification"] = self.out / "verification.csv"
+            verify.write_csv_file(files["verification"], self.report.verification)
+        if reporter is not None:
+            files["report"] = self.out / "report.pdf"
+            reporter(files["report"], report.from_run(self, res, m, files.get("heatmap_png")))
         self.report.files = files
         s.exported = tuple(str(p) for p in files.values())
         say(1.0, f"{len(files)} files written to {self.out}")
+
+    def verify(self, res) -> None:
+        """The tag on every verification point, located with the anchors' prior (eq. 17)."""
+        o = self.opts
+        self.report.verification = verify.run_points(
+            verify.read_points(o.verify_path), res, self.sim, self.station, self.session,
+            self.anchors, self.tags[0], self.shape, self.sigma_one,
+            dwell_s=o.stop_seconds / o.speed, timeout_s=o.timeout_s, say=self.say, stop=self.stop)
 
     def close(self) -> None:
         st = self.station
@@ -316,6 +351,8 @@ def check_inputs(site_path, survey_path, out_dir, options: CommissionOptions | N
             d.id for d in site.devices if d.role in ("anchor", "tag")]:
         raise InputError(f"--reference-clock {opts.reference_clock}: the site has no anchor or "
                          "tag with that id")
+    if opts.verify_path is not None:
+        verify.read_points(opts.verify_path)  # bad points: exit 2 before anything runs
     if not any(d.role == "tag" for d in site.devices) or not site.tag_path:
         raise InputError(f"{site.source}: the site has no tag with a tag path; topology "
                          "discovery needs a tag carried to several stops")
@@ -329,11 +366,13 @@ def check_inputs(site_path, survey_path, out_dir, options: CommissionOptions | N
 
 def commission(site_path, survey_path, out_dir, store, options: CommissionOptions | None = None,
                *, progress: Callable[[float, str], None] | None = None,
-               should_stop: Callable[[], bool] | None = None, renderer=None) -> CommissionReport:
+               should_stop: Callable[[], bool] | None = None, renderer=None,
+               reporter=None) -> CommissionReport:
     """Run every step on the simulated site; files into ``out_dir``, records into ``store``.
 
     ``progress(fraction, text)`` (fraction -1 for detail lines); ``renderer`` draws the
-    heatmap PNG (app.gui.heatmap_image.render_png; None: no PNG).
+    heatmap PNG (app.gui.heatmap_image.render_png; None: no PNG); ``reporter(path, content)``
+    writes report.pdf (app.gui.report.write_pdf; None: no report).
 
     Raises InputError (bad site, survey or options: before anything runs), LinkError (a
     device that does not answer), QualityError (after writing everything, when the worst
@@ -350,10 +389,11 @@ def commission(site_path, survey_path, out_dir, store, options: CommissionOption
         run.connect()
         run.calibrate()
         run.topology()
-        run.solve_and_export(renderer)
+        run.solve_and_export(renderer, reporter)
     finally:
         run.close()
     report = run.report
+    accept.final_checks(report, f"results written to {out}")  # acceptance, verification
     worst = report.map.worst_sigma3_m
     if opts.max_sigma3_m is not None and not (worst <= opts.max_sigma3_m):
         raise QualityError(f"the worst covered 3-sigma error is {worst:.3f} m, above --max-sigma3 "
