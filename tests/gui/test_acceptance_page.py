@@ -74,8 +74,11 @@ def test_every_note_can_be_read(wizard, qtbot):
     page = wizard.page_of(PageId.WELCOME)
     notes = tuple(f"note number {k}" for k in range(10))
     page.verdict.show_verdict(Verdict(True, (), notes))
-    assert "note number 5" in page.verdict.text() and "note number 9" not in page.verdict.text()
-    assert "4 more notes" in page.verdict.text()
+    from app.gui.widgets import NOTES_SHOWN
+
+    last = f"note number {NOTES_SHOWN - 1}"
+    assert last in page.verdict.text() and f"note number {NOTES_SHOWN}" not in page.verdict.text()
+    assert f"{10 - NOTES_SHOWN} more notes" in page.verdict.text()
     page.verdict.linkActivated.emit("#notes")  # the technician clicks "show all"
     assert all(n in page.verdict.text() for n in notes)
     page.verdict.linkActivated.emit("#notes")
