@@ -59,7 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "carried to every stop, align it to the survey, map the localization uncertainty and "
         "export everything, over the same serial stack as the wizard. With --simulate the "
         "simulator's control channel does the technician's part (placing pairs, the laser "
-        "meter, carrying the tag). Progress on stderr; at the end, where the results went.",
+        "meter, carrying the tag). Progress on stderr; at the end, where the results went. "
+        "An interrupted run (Ctrl-C, a crash, kill -9) resumes when the same command is started "
+        "again with the same --db and -o: what was recorded is not recorded again.",
         epilog="Exit codes: 0 done; 1 a quality check failed (--max-sigma3) or the solve did "
         "not succeed; 2 bad input (site, survey, option); 3 a device or link failure.")
     p.add_argument("--simulate", metavar="SITE", required=True,
@@ -95,6 +97,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "3-sigma error exceeds M metres")
     p.add_argument("--timeout", type=_positive, default=60.0, metavar="S",
                    help="give up on a pair or a stop after S seconds without enough data (default 60)")
+    p.add_argument("--restart", action="store_true",
+                   help="start again from the first step even when the database holds an "
+                   "interrupted run for this site and output folder (default: resume it)")
     p.set_defaults(func=run)
 
 
@@ -111,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
                              recalibrate=args.recalibrate, write_devices=args.write_devices,
                              reference_clock=args.reference_clock, sigma_uwb_m=args.sigma_uwb,
                              max_sigma3_m=args.max_sigma3, heatmap_step_m=args.heatmap_step,
-                             timeout_s=args.timeout)
+                             timeout_s=args.timeout, restart=args.restart)
     t0 = time.monotonic()
     stop = threading.Event()
 

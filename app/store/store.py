@@ -13,6 +13,7 @@ from app.store.base import StoreBase, guarded
 from app.store.calibrations import CalibrationsMixin
 from app.store.journal import (SELECT_EXCHANGE_ID, JournalWriter, event_dict, exchange_dict,
                                iter_exchanges, to_json)
+from app.store.progress import ProgressMixin
 from app.store.sites import SitesMixin
 from app.store.transfer import TransferMixin
 from app.store.values import ROLES, Device, Session, UwbConfig, iso_time, normalize_eui64, utc_now
@@ -23,7 +24,7 @@ _DEVICE_COLS = ("eui64, short_id, role, label, board, antenna, firmware, uwb_con
                 "first_seen, last_seen")
 
 
-class CalibrationStore(CalibrationsMixin, SitesMixin, TransferMixin, StoreBase):
+class CalibrationStore(CalibrationsMixin, SitesMixin, TransferMixin, ProgressMixin, StoreBase):
     """The local calibration database: devices, calibrations, sites, sessions and journals.
 
     Parameters

@@ -171,6 +171,30 @@ class Collector:
             self._parts[k].append(v)
         self._n += n
 
+    def add_exchanges(self, ex: Exchanges) -> int:
+        """Add exchanges collected before (a resumed run), keeping their tag-stop labels.
+
+        Device and stop names are mapped onto this collector's own indices; the stop windows
+        are not touched (the rows carry their stop already). Returns the rows added.
+        """
+        n = len(ex)
+        if not n:
+            return 0
+        with self._lock:
+            ids = np.array([self._index(d) for d in ex.ids], dtype=np.int32)
+            stops = np.array([self._stops.setdefault(s, len(self._stops)) for s in ex.stops]
+                             + [-1], dtype=np.int32)
+            cols = {"a": ids[ex.a], "b": ids[ex.b], "stop": stops[ex.stop],
+                    "time_s": np.asarray(ex.time_s, dtype=float),
+                    "range_m": np.asarray(ex.range_m, dtype=float),
+                    "rssi_dbm": np.asarray(ex.rssi_dbm, dtype=float),
+                    "ppm": np.asarray(ex.ppm, dtype=float), "ds": np.asarray(ex.ds, dtype=bool)}
+            for k in _FIELDS:
+                self._parts[k].append(np.array(cols[k]))
+            self._n += n
+            self._snapshot = None
+        return n
+
     def clear(self) -> None:
         """Forget every exchange and stop (a new phase of the commissioning)."""
         with self._lock:

@@ -4,29 +4,31 @@ Connect (identify every USB device, check them), device calibration (hardware-de
 clock offsets, the shipped bias shape; devices the database knows skip it), topology
 discovery (anchor-to-anchor ranges and the tag at every stop), geometric alignment with the
 survey, the uncertainty map, the exports and the database. The step rules are the same
-:class:`app.core.flow.Flow` the wizard uses.
+:class:`app.core.flow.Flow` the wizard uses, and each step's procedure is the same step
+controller (app.workflow.steps) the wizard's page renders: this module only drives them.
+
+Every finished pair, tag stop and step is kept in the database (app.workflow.steps.resume):
+the same command again, with the same database and output folder, resumes an interrupted
+run without recording again what it had (``restart`` starts over).
 """
 
 from __future__ import annotations
 
 import logging
-import math
-import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
-from app.core.flow import MIN_ANCHORS_PER_STOP, MIN_RANGES_PER_LINK, Flow, PageId, Session, Verdict
+from app.core.flow import MIN_RANGES_PER_LINK, Flow, PageId, Session, Verdict
 from app.core.site import load_site
 from app.errors import InputError, LinkError, QualityError
 from app.workflow import devicecal as dc
-from app.workflow import exports, solver
-from app.workflow import ranges as rg
 from app.workflow.collect import Collector
 from app.workflow.simsite import SimulatedSite
-from app.workflow.station import Station, identify, remember_devices, statuses
+from app.workflow.station import Station, identify
+from app.workflow.steps import (ConnectStep, DeviceCalStep, ExportStep, RunProgress, SolveStep,
+                                StepContext, StepOptions, SurveyStep, TopologyStep)
+from app.workflow.steps.driver import SimHands, drive
 from app.workflow.survey import check_file
 
 log = logging.getLogger(__name__)
@@ -53,6 +55,8 @@ class CommissionOptions:
     heatmap_step_m: float | None = None
     #: Seconds (host) to wait for a pair's or a stop's data before giving up.
     timeout_s: float = 60.0
+    #: Start again even when the database has an unfinished run for this site and folder.
+    restart: bool = False
 
 
 @dataclass
@@ -80,213 +84,132 @@ def _require(verdict: Verdict, what: str) -> None:
 
 
 class _Run:
-    """One commissioning: the state shared by its steps."""
+    """One commissioning: the step controllers driven one after the other."""
 
     def __init__(self, site, check, out: Path, store, opts: CommissionOptions, say, stop) -> None:
         self.site, self.check, self.out, self.store, self.opts = site, check, out, store, opts
         self.say, self.stop = say, stop
-        self.anchors = [d.id for d in site.devices if d.role == "anchor"]
-        self.tags = [d.id for d in site.devices if d.role == "tag"]
         self.flow = Flow(min_ranges_per_link=opts.min_ranges_per_link, max_sigma3_m=opts.max_sigma3_m)
         self.session = Session(site=site.name, simulated=True)
         self.report = CommissionReport(out_dir=out, session=self.session,
                                        db_path=getattr(store, "path", None))
         self.sim = SimulatedSite(site, speed=opts.speed)
+        self.hands = SimHands(self.sim)
         self.station: Station | None = None
-        self.ranging_now: set[str] = set()
+        self.writer = None
+        self.progress = RunProgress.open(store, "commission", site.name, str(out.resolve()),
+                                         fresh=opts.restart)
+        self.ctx: StepContext | None = None
 
-    # --- 1. connect --------------------------------------------------------------------
+    def _drive(self, step, span, error=LinkError):
+        return drive(step, self.station, self.hands, say=self.say, span=span,
+                     should_stop=self.stop, error=error)
+
+    # --- 1. connect ----------------------------------------------------------------------
     def connect(self) -> None:
-        s, opts = self.session, self.opts
+        s, opts, prog = self.session, self.opts, self.progress
+        if prog.resumed:
+            self.say(0.0, f"resuming the commissioning of {self.site.name} in {self.out} "
+                     f"({prog.summary()}); --restart starts again")
         self.say(0.0, f"starting the simulated site {self.site.name} (speed {opts.speed:g}x)")
         ports = self.sim.start()
         self.say(0.02, f"identifying {len(ports)} USB devices")
         idents = identify(list(ports.values()))
-        s.devices = statuses(idents, None if opts.recalibrate else self.store)
-        verdict = self.flow.check(PageId.CONNECT, s)
-        _require(verdict, "the devices cannot be commissioned")
-        self.report.warnings += list(verdict.warnings)
-        remember_devices(self.store, idents)
+        self.ctx = ctx = StepContext(
+            session=s, flow=self.flow, store=self.store, station=None, progress=prog,
+            options=StepOptions(pair_exchanges=opts.pair_exchanges,
+                                min_ranges_per_link=opts.min_ranges_per_link,
+                                stop_dwell_s=opts.stop_seconds / opts.speed,
+                                timeout_s=opts.timeout_s, recalibrate=opts.recalibrate,
+                                write_devices=opts.write_devices,
+                                reference_clock=opts.reference_clock,
+                                sigma_uwb_m=opts.sigma_uwb_m, heatmap_step_m=opts.heatmap_step_m),
+            avoid=self.sim.nlos_pairs())
+        step = ConnectStep(ctx, order=[d.id for d in self.site.devices])
+        step.start(0.0)
+        step.identified(idents, use_database=not opts.recalibrate)
+        if not step.same_devices_as_before():
+            self.say(0.02, "other devices answer than when the run began: starting again")
+            self.progress = prog = ctx.progress = RunProgress.open(
+                self.store, "commission", self.site.name, str(self.out.resolve()), fresh=True)
+            step.identified([], use_database=not opts.recalibrate)
+        ok = step.accept()
+        for m in step.take_messages():
+            if m.level == "warning":
+                self.report.warnings.append(m.text)
+        _require(self.flow.check(PageId.CONNECT, s), "the devices cannot be commissioned")
         for d in s.devices:
             self.say(-1, f"{d.id:<6} {d.role:<8} EUI {d.eui64}  {d.board}  {d.firmware}  {d.uwb_config}"
                      + ("  (calibrated before)" if d.known_delay else ""))
-        self.config = idents[0].info.config
-        self.cfg_key = s.devices[0].uwb_config
-        self.ranging = {d.id: d for d in s.devices if d.ranges}
+        assert ok
         sid = self.store.begin_session(kind="commission", site=self.site.name,
                                        meta={"devices": {d.id: d.eui64 for d in s.devices},
-                                             "simulated": True, "speed": opts.speed})
-        self.report.session_id = sid
+                                             "simulated": True, "speed": opts.speed,
+                                             "run": prog.run_id, "resumed": prog.resumed})
+        self.report.session_id = ctx.store_session = sid
         self.writer = self.store.journal(sid)
-        self.data = Collector([d.id for d in s.devices], self.tags)
+        ranging = {d.id: d.port for d in s.devices if d.ranges}
 
         def on_link(dev: str, up: bool) -> None:
             s.set_connected(dev, up)
             self.say(-1, f"{dev}: link {'back' if up else 'lost; waiting for it to come back'}")
 
-        self.station = Station({d.id: d.port for d in self.ranging.values()}, self.writer,
-                               self.data, on_link=on_link)
+        self.station = Station(ranging, self.writer,
+                               Collector([d.id for d in s.devices], ctx.tags), on_link=on_link)
         self.station.start()
-        self.ranging_now = set(self.ranging)
+        ctx.station = self.station
 
-    def set_ranging(self, active: set[str]) -> None:
-        """Only ``active`` devices range (a pair on the bench; everything when mounted)."""
-        for dev in self.ranging:
-            on = dev in active
-            if on != (dev in self.ranging_now):
-                client = self.station.client(dev)
-                if on:
-                    client.start_ranging()
-                else:
-                    client.stop_ranging()
-        self.ranging_now = set(active)
-
-    # --- 2. device calibration -----------------------------------------------------------
+    # --- 2. device calibration, 3. topology discovery ----------------------------------------
     def calibrate(self) -> None:
-        s, opts, st, store = self.session, self.opts, self.station, self.store
-        self.shape = store.default_bias(self.cfg_key)
-        known = {}
-        for d in self.ranging.values():
-            if d.known_delay:
-                cal = store.current_calibration(d.eui64, self.cfg_key)
-                known[d.id] = (cal.hw_delay.delay_ns, cal.hw_delay.std_ns or float("nan"))
-        if known:
-            self.say(0.05, f"{', '.join(sorted(known))}: hardware delay known from the database "
-                     f"for {self.cfg_key}; not calibrated again (--recalibrate to redo)")
-        distance = dc.suggested_pair_distance_m(self.config.prf_mhz, self.config.tx_power_db)
-        pairs = dc.plan_pairs(list(self.ranging), list(known), avoid=self.sim.nlos_pairs())
-        recs = []
-        for k, (a, b) in enumerate(pairs):
-            if self.stop():
-                raise KeyboardInterrupt
-            self.say(0.05 + 0.3 * k / max(1, len(pairs)),
-                     f"device calibration: pair {k + 1}/{len(pairs)}: {b} placed {distance:g} m from {a}")
-            self.set_ranging({a, b})
-            self.sim.place_pair(a, b, distance)
-            since = time.monotonic() + self.data.settle_s
-            true_m = self.sim.laser(a, b)
-            done = st.run_until(lambda: dc.pair_count(self.data.snapshot(), a, b, since, true_m)
-                                >= opts.pair_exchanges, opts.timeout_s, self.stop)
-            rec = dc.pair_recording(self.data.snapshot(), a, b, true_m, since)
-            self.sim.mount(b)
-            if not done and rec.n < 5:
-                raise LinkError(f"pair {a}-{b}: only {rec.n} exchanges in {opts.timeout_s:g} s; "
-                                "are both devices powered and ranging?")
-            ok, msg = dc.regime_message(rec, self.config.prf_mhz)
-            if not ok:
-                self.report.warnings.append(msg)
-            self.say(-1, f"{a}-{b}: laser {true_m:.3f} m, {rec.n} exchanges, median "
-                     f"{_median(rec.measured_m):.3f} m at {_median(rec.rssi_dbm):.1f} dBm")
-            recs.append(rec)
-        self.set_ranging(set(self.ranging))
-        result = dc.estimate(recs, self.shape, {d: v[0] for d, v in known.items()}) if recs else None
-        if result is not None:
-            self.report.warnings += list(result.warnings)
-        self.report.delays, self.report.pairs = result, recs
-        s.calibrations = dc.calibrations(s.devices, result, known, {}, "")
-        _require(self.flow.check(PageId.DEVICE_CAL, s), "device calibration")
-        n = dc.save(store, s.devices, s.calibrations, {}, clock_kind="", clock_reference="",
-                    site=self.site.name, session=self.report.session_id)
-        for c in s.calibrations.values():
-            self.say(-1, f"{c.id:<6} hw delay {c.delay_ns:+.3f} +- {c.std_ns:.3f} ns ({c.source})")
-        self.say(0.36, f"device calibration stored in the database ({n} records)")
+        step = DeviceCalStep(self.ctx)
+        self._drive(step, (0.05, 0.36))
+        _require(self.flow.check(PageId.DEVICE_CAL, self.session), "device calibration")
+        self.report.delays, self.report.pairs = self.ctx.delays, self.ctx.pairs
 
-    def clocks(self, ex) -> None:
-        """Clock offsets of every ranging device from the exchanges' own ratios (eq. 5)."""
-        s, opts = self.session, self.opts
-        ref = opts.reference_clock or next(iter(self.ranging))
-        kind = "absolute" if opts.reference_clock else "relative"
-        clocks = dc.clock_offsets(ex, ref)
-        self.report.clocks = clocks
-        s.calibrations = {k: replace(c, clock_ppm=clocks[k].clock_ppm if k in clocks else
-                                     (0.0 if k == ref else None), clock_kind=kind)
-                          for k, c in s.calibrations.items()}
-        dc.save(self.store, s.devices, {}, clocks, clock_kind=kind, clock_reference=ref,
-                site=self.site.name, session=self.report.session_id)
-        what = "absolute (reference clock on" if kind == "absolute" else "relative to"
-        self.say(-1, f"clock offsets {what} {ref}{')' if kind == 'absolute' else ''}: " + ", ".join(
-            f"{d} {c.clock_ppm:+.3f}" for d, c in clocks.items()) + " ppm")
-        if opts.write_devices:
-            for c in s.calibrations.values():
-                if c.source == "measured":
-                    self.station.client(c.id).write_calibration(
-                        dc.device_record(c, self.config.channel, self.config.prf_mhz, self.shape))
-            self.say(-1, "calibrations written into the devices' memory")
-
-    # --- 3. topology discovery -------------------------------------------------------------
-    def topology(self):
-        s, opts, st = self.session, self.opts, self.station
-        topo = Collector([d.id for d in s.devices], self.tags)
-        st.set_collector(topo)
-        tag = self.tags[0]
+    def topology(self) -> None:
+        opts, ctx = self.opts, self.ctx
         stops = list(opts.stops) if opts.stops is not None else list(range(len(self.site.tag_path)))
-        dwell = opts.stop_seconds / opts.speed
-        need = min(len(self.anchors), MIN_ANCHORS_PER_STOP)
-        for n, k in enumerate(stops):
-            if self.stop():
-                raise KeyboardInterrupt
-            name = rg.stop_id(tag, k)
-            self.say(0.38 + 0.4 * n / len(stops),
-                     f"topology: tag {tag} at stop {k + 1} ({n + 1} of {len(stops)})")
-            self.sim.tag_to_stop(tag, k)
-            t0 = time.monotonic()
-            topo.begin_stop(name, t0)
-
-            def stop_done(name=name, t0=t0) -> bool:
-                if time.monotonic() - t0 < dwell + topo.settle_s:
-                    return False
-                status = rg.stop_statuses(topo.snapshot(), self.anchors, self.tags).get(name)
-                return status is not None and status.anchors_with(opts.min_ranges_per_link) >= need
-
-            st.run_until(stop_done, dwell + opts.timeout_s, self.stop)
-            topo.end_stop(time.monotonic())
-        ex = topo.snapshot()
-        self.clocks(ex)
-        s.stops = rg.stop_statuses(ex, self.anchors, self.tags)
-        s.anchor_links = rg.anchor_links(ex, self.anchors, opts.min_ranges_per_link)
-        _require(self.flow.check(PageId.TOPOLOGY, s), "topology discovery")
-        self.ranges, self.sigma_one, nrows, dropped = rg.solve_input(
-            ex, s.calibrations, self.shape, self.anchors, self.tags)
-        moving = f"; {dropped} recorded while moving left out" if dropped else ""
-        self.say(0.8, f"{nrows} ranges over {self.ranges.n_rows} links between "
-                 f"{len(self.anchors)} anchors and {len(s.stops)} tag stops (one range scatters "
-                 f"{self.sigma_one:.3f} m{moving}); solving")
+        step = TopologyStep(ctx, stops)
+        self._drive(step, (0.38, 0.78))
+        self.report.clocks = getattr(step, "clocks", {})
+        _require(self.flow.check(PageId.TOPOLOGY, self.session), "topology discovery")
 
     # --- 4. geometric alignment, 5. uncertainty, 6. export ------------------------------------
     def solve_and_export(self, renderer) -> None:
-        s, opts, say = self.session, self.opts, self.say
-        s.survey = self.check.status
-        _require(self.flow.check(PageId.SURVEY, s), "survey")
-        sigma = opts.sigma_uwb_m if opts.sigma_uwb_m is not None else self.sigma_one
-        res = solver.solve(self.ranges, self.check.survey, sigma_uwb_m=sigma,
-                           progress=lambda f, t: say(0.8 + 0.1 * f, f"solve: {t}"),
-                           should_stop=self.stop)
-        if not res.success:
-            raise QualityError(f"the solve did not succeed: {res.message}")
-        m = solver.heatmap(res, step_m=opts.heatmap_step_m)
-        s.result = solver.status(res, True, m.worst_sigma3_m)
-        self.report.result, self.report.map = res, m
-        self.report.warnings += list(res.warnings)
-        _require(self.flow.check(PageId.UNCERTAINTY, s), "localization uncertainty")
-        say(0.92, f"solved: sigma_UWB {res.sigma_uwb_m:.3f} m, {s.result.outliers} outlier(s), "
-            f"3-sigma {_nanmin(m.sigma3_m):.3f} .. {m.worst_sigma3_m:.3f} m over "
-            f"{100 * m.covered:.0f} % of the floor")
-        files = exports.write_all(self.out, res, m, data=self.ranges, renderer=renderer,
-                                  pairs=self.report.pairs, delays=self.report.delays,
-                                  calibrations=s.calibrations)
-        exports.save_to_store(self.store, self.site, res, self.check, s.devices,
-                              self.report.session_id)
+        ctx, say = self.ctx, self.say
+        survey = SurveyStep(ctx)
+        survey.set_survey(self.check)
+        _require(self.flow.check(PageId.SURVEY, self.session), "survey")
+        step = SolveStep(ctx)
+        step.start(0.0)
+        out = step.task.run(progress=lambda f, t: say(0.8 + 0.1 * f, f"solve: {t}"),
+                            should_stop=self.stop)
+        say(0.8, f"{out.rows} ranges over {out.data.n_rows} links between {len(ctx.anchors)} "
+            f"anchors and {len(self.session.stops)} tag stops (one range scatters "
+            f"{out.sigma_one_m:.3f} m" + (f"; {out.dropped} recorded while moving left out"
+                                          if out.dropped else "") + ")")
+        if not out.result.success:
+            raise QualityError(f"the solve did not succeed: {out.result.message}")
+        step.task_done(0.0, out)
+        self._drive(step, (0.8, 0.92), error=QualityError)
+        self.report.result, self.report.map = out.result, out.map
+        exp = ExportStep(ctx, site=self.site, renderer=renderer)
+        exp.export(self.out)
+        files = self._drive(exp, (0.92, 1.0), error=QualityError)
         self.report.files = files
-        s.exported = tuple(str(p) for p in files.values())
+        self.progress.save_state(ctx, PageId.EXPORT)
+        self.progress.finish()
         say(1.0, f"{len(files)} files written to {self.out}")
 
     def close(self) -> None:
+        if self.ctx is not None:
+            self.report.warnings += [w for w in self.ctx.warnings if w not in self.report.warnings]
         st = self.station
         if st is not None:
             st.close()
             self.report.lost = st.lost
             self.report.exchanges = st.recorder.exchanges
-        if getattr(self, "writer", None) is not None:
+        if self.writer is not None:
             self.writer.close()
         if self.report.session_id is not None:
             self.store.end_session(self.report.session_id, received=self.report.exchanges,
@@ -352,14 +275,3 @@ def commission(site_path, survey_path, out_dir, store, options: CommissionOption
                            f"{opts.max_sigma3_m:g} m (results written to {out})")
     return report
 
-
-def _median(v) -> float:
-    v = np.asarray(v, dtype=float)
-    v = v[np.isfinite(v)]
-    return float(np.median(v)) if v.size else math.nan
-
-
-def _nanmin(v) -> float:
-    v = np.asarray(v, dtype=float)
-    v = v[np.isfinite(v)]
-    return float(v.min()) if v.size else math.nan

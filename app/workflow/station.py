@@ -111,6 +111,9 @@ def remember_devices(store, identities: list[Identity]) -> None:
 class Station:
     """Records from some ports into a journal and a collector, on the caller's thread.
 
+    It is the step controllers' :class:`app.workflow.steps.base.StationPort` for devices on
+    USB: :meth:`set_ranging`, :meth:`new_phase`, :meth:`write_calibration`.
+
     Parameters
     ----------
     ports : {device id: port path} of the devices to record from.
@@ -130,6 +133,7 @@ class Station:
                                  sink=self._rows.append, window_s=0.0)
         self.on_link = on_link
         self._connected = {d: True for d in self.ports}
+        self._ranging = set(self.ports)
         self.started = False
 
     def start(self) -> None:
@@ -182,6 +186,27 @@ class Station:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             self.pump(min(0.05, max(0.0, end - time.monotonic())))
+
+    # --- the StationPort of the step controllers -------------------------------------------
+    def set_ranging(self, active) -> None:
+        """Only ``active`` devices range (a pair on the bench); None: every device."""
+        want = set(self.ports) if active is None else set(active)
+        for dev in self.ports:
+            on = dev in want
+            if on != (dev in self._ranging):
+                c = self.client(dev)
+                c.start_ranging() if on else c.stop_ranging()
+        self._ranging = want & set(self.ports)
+
+    def new_phase(self) -> Collector:
+        """Collect afresh from now on (the devices were moved); the new collector."""
+        old = self.collector
+        self.set_collector(Collector(old.usb, old.tags, settle_s=old.settle_s))
+        return self.collector
+
+    def write_calibration(self, device_id: str, record) -> None:
+        """Store a calibration record in the device's memory (LinkError when it refuses)."""
+        self.client(device_id).write_calibration(record)
 
     def connected(self, device_id: str) -> bool:
         return self._connected.get(device_id, False)
