@@ -64,10 +64,12 @@ class SimulatedSite:
         sock = self._dir / "control.sock"
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(
             [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
-        cmd = [sys.executable, "-m", "app", "simulate", str(self.site_path), "--port-dir",
+        # the guard stops the simulator when this process ends, even by kill -9
+        cmd = [sys.executable, "-m", "app.workflow.simguard",
+               sys.executable, "-m", "app", "simulate", str(self.site_path), "--port-dir",
                str(self._dir / "ports"), "--control", str(sock), "--ports-file", str(ports_file),
                "--speed", f"{self.speed:g}"]
-        self._proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+        self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                       stderr=subprocess.PIPE, env=env, start_new_session=True)
         deadline = time.monotonic() + START_TIMEOUT_S
         while not (ports_file.exists() and sock.exists()):
@@ -105,8 +107,9 @@ class SimulatedSite:
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait(5)
-            if proc.stderr is not None:
-                proc.stderr.close()
+            for pipe in (proc.stderr, proc.stdin):
+                if pipe is not None:
+                    pipe.close()
         self.control = None
         if self._dir is not None:
             shutil.rmtree(self._dir, ignore_errors=True)

@@ -76,6 +76,9 @@ class DeviceCalStep(Step):
         if cfg is not None:
             self.distance_m = dc.suggested_pair_distance_m(cfg.prf_mhz, cfg.tx_power_db)
         prog = ctx.progress
+        #: a resumed run that had finished this step stored its delays already
+        self.saved_before = bool(prog is not None and prog.resumed
+                                 and prog.step >= PageId.DEVICE_CAL)
         stored = prog.known() if prog is not None else None
         if stored is not None and not ctx.options.recalibrate:
             self.known = stored  # as it was when the run began, not after its own save
@@ -233,7 +236,9 @@ class DeviceCalStep(Step):
         ctx.delays = result
         ctx.pairs = list(self.recorded)
         s.calibrations = dc.calibrations(s.devices, result, self.known, {}, "")
-        if result is not None:
+        if result is not None and self.saved_before:
+            self.say("device calibration as stored before (not stored again)")
+        elif result is not None:
             for w in result.warnings:
                 self.say(w, "warning")
             for p in result.flagged:

@@ -184,6 +184,11 @@ class TopologyStep(Step):
         ref = ctx.options.reference_clock or (ctx.ranging[0] if ctx.ranging else "")
         kind = "absolute" if ctx.options.reference_clock else "relative"
         self.clock_reference, self.clock_kind = ref, kind
+        stored = ctx.progress.clocks() if ctx.progress is not None else None
+        if stored is not None and stored[1:] == (ref, kind):
+            self.say("clock offsets as measured before (not stored again)")
+            self._take_clocks(stored[0], save=False)
+            return
         self.progress = (1.0, "clock offsets ...")
         self.task = Task("clock offsets", dc.clock_offsets, (self.collector.snapshot(), ref))
 
@@ -196,11 +201,12 @@ class TopologyStep(Step):
         self.say(f"clock offsets not measured: {message}", "warning")
         self._take_clocks({})
 
-    def _take_clocks(self, clocks: dict) -> None:
+    def _take_clocks(self, clocks: dict, save: bool = True) -> None:
         ctx, s = self.ctx, self.ctx.session
         ref, kind = self.clock_reference, self.clock_kind
         if clocks:
             apply_clocks(s, clocks, ref, kind)
+        if clocks and save:
             dc.save(ctx.store, s.devices, {}, clocks, clock_kind=kind, clock_reference=ref,
                     site=s.site or None, session=ctx.store_session)
             if ctx.progress is not None:
@@ -210,7 +216,7 @@ class TopologyStep(Step):
                 f"{d} {c.clock_ppm:+.3f}" for d, c in clocks.items()) + " ppm")
         self.clocks = clocks
         self.clocks_done = True
-        if ctx.options.write_devices:
+        if ctx.options.write_devices and save:
             self._write_devices()
         ex = self.collector.snapshot()
         s.stops = rg.stop_statuses(ex, ctx.anchors, ctx.tags)
