@@ -50,7 +50,7 @@ def test_every_output_file_is_written_and_readable(run):
     doc = run["result"]
     assert {"devices", "outliers", "sigma_uwb_m", "warnings"} <= set(doc)
     anchors = _rows(out / "anchors.csv")
-    assert [r["id"] for r in anchors] == sorted(r["id"] for r in anchors) or len(anchors) == 8
+    assert len(anchors) == 8  # each anchor once (the set is checked below)
     assert set(anchors[0]) == {"id", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z"}
     assert {r["id"] for r in anchors} == {f"A{k}" for k in range(1, 9)}
     yaml = (out / "anchors.yaml").read_text().splitlines()
@@ -162,7 +162,8 @@ def test_known_devices_skip_calibration_and_the_quality_check_fails_after_writin
                     timeout=240)
     assert proc.returncode == 1, proc.stderr[-2000:]
     assert "not calibrated again" in proc.stderr
-    assert "pair 1/" not in proc.stderr
+    assert "hardware delays in force" in proc.stderr
+    assert " laser " not in proc.stderr and "pair 1 of" not in proc.stderr  # no pair recorded
     assert "--max-sigma3" in proc.stderr.strip().splitlines()[-1]
     rows = _rows(out / "device_calibration.csv")
     assert rows and all(r["source"] == "database" for r in rows)
