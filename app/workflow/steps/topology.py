@@ -23,6 +23,7 @@ from app.errors import CalibrationError, LinkError
 from app.workflow import devicecal as dc
 from app.workflow import ranges as rg
 from app.workflow.steps.base import HandsRequest, Step, Task
+from app.workflow.steps.counts import LinkCounter
 from app.workflow.steps.resume import exchanges_slice
 
 
@@ -56,6 +57,8 @@ class TopologyStep(Step):
         #: Number of stops after which a topology solve is worth showing (the wizard's view).
         self.solve_wanted = 0
         self.clocks_done = False
+        #: Ranges per pair and per stop, counted as they arrive (O(new rows) per poll).
+        self.counts = LinkCounter()
 
     # --- set-up ------------------------------------------------------------------------------
     def start(self, now: float) -> None:
@@ -134,8 +137,11 @@ class TopologyStep(Step):
     def poll(self, now: float, snapshot) -> None:
         ctx = self.ctx
         ex = self.collector.snapshot() if self.collector is not None else snapshot
-        stops = rg.stop_statuses(ex, ctx.anchors, ctx.tags)
+        self.counts.update(ex)
+        stops = self.counts.stop_statuses(ctx.anchors)
         ctx.session.stops = stops
+        ctx.session.anchor_links = self.counts.anchor_links(ctx.anchors,
+                                                            ctx.options.min_ranges_per_link)
         if self.current is None:
             return
         name, k, t0 = self.current
@@ -219,8 +225,9 @@ class TopologyStep(Step):
         if ctx.options.write_devices and save:
             self._write_devices()
         ex = self.collector.snapshot()
-        s.stops = rg.stop_statuses(ex, ctx.anchors, ctx.tags)
-        s.anchor_links = rg.anchor_links(ex, ctx.anchors, ctx.options.min_ranges_per_link)
+        self.counts.update(ex)
+        s.stops = self.counts.stop_statuses(ctx.anchors)
+        s.anchor_links = self.counts.anchor_links(ctx.anchors, ctx.options.min_ranges_per_link)
         ctx.exchanges = ex
         self.finish(ex)
 
