@@ -177,15 +177,17 @@ class Session:
 
 @dataclass(frozen=True)
 class Verdict:
-    """Whether a step is complete: ``blockers`` say why not, ``warnings`` what to look at."""
+    """Whether a step is complete: ``blockers`` say why not, ``warnings`` what to look at,
+    ``notes`` what is worth knowing but needs no action (a delay taken from the database)."""
 
     ok: bool
     blockers: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()
 
     @classmethod
-    def of(cls, blockers: list[str], warnings: list[str]) -> "Verdict":
-        return cls(not blockers, tuple(blockers), tuple(warnings))
+    def of(cls, blockers: list[str], warnings: list[str], notes: list[str] = ()) -> "Verdict":
+        return cls(not blockers, tuple(blockers), tuple(warnings), tuple(notes))
 
 
 def _names(ids, limit: int = 6) -> str:
@@ -289,10 +291,11 @@ class Flow:
             warnings.append(f"{_names(radio)}: not on USB, so not calibrated here (zero "
                             "hardware delay assumed)")
         known = [c.id for c in s.calibrations.values() if c.source == "database"]
+        notes = []
         if known:
-            warnings.append(f"{_names(sorted(known))}: hardware delay from the calibration "
-                            "database (calibrated before for this configuration)")
-        return Verdict.of(blockers, warnings)
+            notes.append(f"{_names(sorted(known))}: hardware delay from the calibration "
+                         "database (calibrated before for this configuration)")
+        return Verdict.of(blockers, warnings, notes)
 
     def _check_topology(self, s: Session) -> Verdict:
         blockers: list[str] = []

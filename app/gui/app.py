@@ -41,16 +41,27 @@ class Autopilot(QObject):
         self.timer.setInterval(200)
         self.timer.timeout.connect(self._poll)
         self._page = None
+        from app.gui.watchdog import StallWatch
+
+        self.watch = StallWatch(self, where=lambda: PageId(self.wizard.currentId()).name.lower()
+                                if self.wizard.currentId() >= 0 else "")
 
     def start(self) -> None:
         self.wizard.resize(1280, 820)  # the same pictures on every machine
+        self.wizard.ask_before_closing = False
+        self.wizard.ctx.status_message.connect(
+            lambda text: print(f"uwbc wizard: {text}", file=sys.stderr, flush=True))
         if self.shots is not None:
             self.wizard.ctx.export_dir = self.shots
             self.wizard.page_of(PageId.EXPORT).folder.setText(str(self.shots))
         QTimer.singleShot(300, self._enter)
+        self.watch.start()
 
     def _enter(self) -> None:
         self._page = self.wizard.currentPage()
+        pid = PageId(self.wizard.currentId())
+        print(f"uwbc wizard: autopilot on page {int(pid)} {pid.name.lower()}", file=sys.stderr,
+              flush=True)
         self._t0 = time.monotonic()
         self._page.autopilot()
         self.timer.start()
@@ -143,4 +154,5 @@ def run_wizard(site: str | None, db: str | None, autopilot: bool = False,
         if shots is not None:
             print(f"uwbc wizard: {len(pilot.saved)} page pictures and the exports in {shots}",
                   file=sys.stderr)
+        print(f"uwbc wizard: {pilot.watch.summary()}", file=sys.stderr)
     return 0

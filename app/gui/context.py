@@ -5,13 +5,16 @@ the :class:`app.gui.workers.LinkHub`, the background runners and the calibration
 and keeps the :class:`app.core.flow.Session` the flow rules read. Exchanges from the link
 workers go into the current phase's :class:`app.workflow.collect.Collector`; pages read
 snapshots of it from their timers, never once per message.
+
+It is also the step controllers' station (:class:`app.workflow.steps.StationPort`:
+``set_ranging``, ``new_phase``, ``write_calibration``) and holds their
+:class:`app.workflow.steps.StepContext` (``steps``), with the run's resume record once the
+welcome page has chosen between resuming a run and a new one (:meth:`begin_run`).
 """
 
 from __future__ import annotations
 
 import logging
-import time
-from dataclasses import dataclass, replace
 from pathlib import Path
 
 from PySide6.QtCore import QObject, Signal
@@ -20,38 +23,19 @@ from app.core.flow import Flow, Session
 from app.core.site import Site, load_site
 from app.gui.background import BackgroundRunner
 from app.gui.workers import LinkHub
-from app.workflow import ranges as rg
-from app.workflow import solver
+from app.workflow import devicecal as dc
 from app.workflow.collect import Collector
 from app.workflow.simsite import SimulatedSite
-from app.workflow.station import config_key, remember_devices, statuses
+from app.workflow.station import config_key
+from app.workflow.steps import (ConnectStep, RunProgress, SolveOutcome, StepContext, StepOptions,
+                                apply_clocks, known_delays, solve_task, take_outcome)
+
+__all__ = ["Commissioning", "SolveOutcome", "solve_task"]
+
+#: Messages kept for the pages' message line and the resume summary.
+MESSAGES_KEPT = 200
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True, eq=False)
-class SolveOutcome:
-    """One background solve: its input, result, map (aligned solves) and pair residuals."""
-
-    surveyed: bool
-    data: object
-    result: object
-    map: object
-    residuals: dict
-    sigma_one_m: float
-    rows: int
-    dropped: int
-    seconds: float
-
-
-def solve_task(ex, cals, shape, anchors, tags, survey, *, progress=None, should_stop=None) -> SolveOutcome:
-    """Ranges from the snapshot, the solve, and (with a survey) the heatmap; off the GUI thread."""
-    t0 = time.monotonic()
-    data, sigma, rows, dropped = rg.solve_input(ex, cals, shape, anchors, tags)
-    res = solver.solve(data, survey, sigma_uwb_m=sigma, progress=progress, should_stop=should_stop)
-    m = solver.heatmap(res) if (survey is not None and res.success) else None
-    return SolveOutcome(survey is not None, data, res, m, solver.residuals(res, data), sigma, rows,
-                        dropped, time.monotonic() - t0)
 
 
 class Commissioning(QObject):
@@ -84,6 +68,7 @@ class Commissioning(QObject):
         self.hub.link_lost.connect(lambda d: self._on_link(d, False))
         self.hub.link_restored.connect(lambda d: self._on_link(d, True))
         self.hub.failed.connect(self._on_port_failed)
+        self.hub.command_finished.connect(self._on_command)
         self.hands = BackgroundRunner(self, replace=False, name="technician")
         self.solver = BackgroundRunner(self, replace=True, name="solve")
         self.fitter = BackgroundRunner(self, replace=True, name="fit")
@@ -92,16 +77,78 @@ class Commissioning(QObject):
         self.failed_ports: dict[str, str] = {}
         self.collector = Collector((), ())
         self.session_id: int | None = None
-        self.shape = None
-        self.pairs: list = []
-        self.delays = None
-        self.survey_check = None
         self.topology: SolveOutcome | None = None
         self.aligned: SolveOutcome | None = None
         self.export_dir: Path | None = None
         self.closed = False
         self._ranging_on: dict[str, bool] = {}
         self.batches = 0
+        #: (level, text) of everything said to the technician, newest last.
+        self.messages: list[tuple[str, str]] = []
+        self.progress: RunProgress | None = None
+        dwell_s = stop_seconds / (speed if self.simulated else 1.0)
+        self.steps = StepContext(session=self.session, flow=self.flow, store=store, station=self,
+                                 options=StepOptions(pair_exchanges=dc.PAIR_EXCHANGES,
+                                                     stop_dwell_s=dwell_s, timeout_s=60.0),
+                                 avoid=({frozenset((n.a, n.b)) for n in self.site.nlos}
+                                        if self.site is not None else set()))
+        self.connect_step = ConnectStep(self.steps, order=[d.id for d in self.site.devices]
+                                        if self.site is not None else None)
+
+    # --- what the steps produced (kept in their context) -------------------------------------
+    @property
+    def pairs(self) -> list:
+        return self.steps.pairs
+
+    @property
+    def delays(self):
+        return self.steps.delays
+
+    @property
+    def survey_check(self):
+        return self.steps.survey
+
+    @survey_check.setter
+    def survey_check(self, check) -> None:
+        self.steps.survey = check
+
+    # --- the run and its messages ------------------------------------------------------------
+    def open_runs(self) -> list:
+        """Unfinished wizard runs of this site (newest first) the welcome page offers."""
+        return [r for r in self.store.open_runs("wizard") if r.site == self.session.site]
+
+    def begin_run(self, resume: bool) -> RunProgress:
+        """Resume the newest unfinished run of this site, or begin a new one."""
+        if self.progress is None:
+            self.progress = RunProgress.open(self.store, "wizard", self.session.site, "",
+                                             fresh=not resume)
+            self.steps.progress = self.progress
+            if self.progress.resumed:
+                self.say("info", f"resuming the run of {self.session.site or 'this site'}: "
+                         f"{self.progress.summary()}")
+        return self.progress
+
+    @property
+    def unsaved(self) -> bool:
+        """Something was recorded or measured and the result is not exported yet."""
+        s = self.session
+        return bool(s.devices) and not s.exported and (
+            bool(self.pairs) or bool(s.stops) or any(c.source == "measured"
+                                                     for c in s.calibrations.values()))
+
+    def say(self, level: str, text: str) -> None:
+        """A line for the technician: kept, logged and shown on the page's message line."""
+        self.messages.append((level, text))
+        del self.messages[:-MESSAGES_KEPT]
+        (log.warning if level in ("warning", "error") else log.info)("%s", text)
+        prefix = {"warning": "Note: ", "error": "Problem: ", "question": "Check: "}.get(level, "")
+        self.status_message.emit(prefix + text)
+
+    def _on_command(self, device: str, what: str, ok: bool, message: str) -> None:
+        if not ok:
+            self.say("error", f"{device}: {what} failed: {message}")
+        elif what == "write calibration":
+            self.say("info", f"{device}: calibration written into the device's memory")
 
     # --- devices ---------------------------------------------------------------------------
     @property
@@ -134,7 +181,9 @@ class Commissioning(QObject):
         if self.session_id is None:
             self.session_id = self.store.begin_session(
                 kind="wizard", site=self.session.site or None,
-                meta={"simulated": self.simulated, "ports": list(ports)})
+                meta={"simulated": self.simulated, "ports": list(ports),
+                      "run": self.progress.run_id if self.progress is not None else None})
+            self.steps.store_session = self.session_id
         self.asked_ports |= set(ports)
         self.hub.open(list(ports), self.store, self.session_id)
 
@@ -151,12 +200,9 @@ class Commissioning(QObject):
     def _on_identified(self, ident) -> None:
         self.identities[ident.id] = ident
         try:
-            remember_devices(self.store, [ident])
+            self.connect_step.identified([ident])
         except Exception as exc:  # noqa: BLE001 - the database refusing is shown, not fatal here
             self.failed.emit(str(exc))
-        order = {d.id: k for k, d in enumerate(self.site.devices)} if self.site else {}
-        idents = sorted(self.identities.values(), key=lambda i: (order.get(i.id, 999), i.id))
-        self.session.devices = statuses(idents, self.store)
         self.collector = Collector([d.id for d in self.session.devices], self.tags)
         self.devices_changed.emit()
 
@@ -169,7 +215,7 @@ class Commissioning(QObject):
         self.link_changed.emit(device, up)
         what = ("back; recording carries on" if up else
                 "lost: check the USB cable; the wizard carries on when it is back")
-        self.status_message.emit(f"{device}: link {what}")
+        self.say("info" if up else "warning", f"{device}: link {what}")
 
     def set_ranging(self, active) -> None:
         """Only ``active`` devices range (a pair on the bench); None: every device."""
@@ -185,6 +231,10 @@ class Commissioning(QObject):
         self.collector = Collector([d.id for d in self.session.devices], self.tags)
         return self.collector
 
+    def write_calibration(self, device_id: str, record) -> None:
+        """Queue a calibration record to the device's link worker (``command_finished``)."""
+        self.hub.write_calibration(device_id, record)
+
     @property
     def uwb_config(self) -> str:
         return self.session.devices[0].uwb_config if self.session.devices else ""
@@ -195,44 +245,34 @@ class Commissioning(QObject):
         return ident.info.config if ident is not None else None
 
     def bias_shape(self):
-        if self.shape is None:
-            self.shape = self.store.default_bias(self.uwb_config)
-        return self.shape
+        return self.steps.bias_shape()
 
     def known_delays(self) -> dict[str, tuple[float, float]]:
         """Devices the database knows for this configuration: {id: (delay, std)}."""
-        out = {}
-        for d in self.session.devices:
-            if d.ranges and d.usb and d.known_delay:
-                cal = self.store.current_calibration(d.eui64, self.uwb_config).hw_delay
-                if cal is not None:
-                    out[d.id] = (cal.delay_ns, cal.std_ns if cal.std_ns is not None else float("nan"))
-        return out
+        return known_delays(self.steps)
 
     # --- solving ---------------------------------------------------------------------------
     def solve(self, surveyed: bool) -> int:
         """Solve in the background from what was collected (a new run replaces the old)."""
         survey = self.survey_check.survey if (surveyed and self.survey_check) else None
+        opts = self.steps.options
         return self.solver.start(solve_task, self.collector.snapshot(), dict(self.session.calibrations),
-                                 self.bias_shape(), self.anchors, self.tags, survey, progress=True)
+                                 self.bias_shape(), self.anchors, self.tags, survey,
+                                 sigma_uwb_m=opts.sigma_uwb_m, heatmap_step_m=opts.heatmap_step_m,
+                                 progress=True)
 
     def take_outcome(self, out: SolveOutcome) -> None:
         """A finished solve: keep it and tell the flow."""
-        status = solver.status(out.result, out.surveyed,
-                               out.map.worst_sigma3_m if out.map is not None else float("nan"))
+        take_outcome(self.session, out)
         if out.surveyed:
             self.aligned = out
-            self.session.result = status
+            self.steps.solve = out
         else:
             self.topology = out
-            self.session.topology = status
         self.result_changed.emit(out.surveyed)
 
     def set_clock(self, clocks: dict, reference: str, kind: str) -> None:
-        s = self.session
-        s.calibrations = {k: replace(c, clock_ppm=clocks[k].clock_ppm if k in clocks else
-                                     (0.0 if k == reference else c.clock_ppm), clock_kind=kind)
-                          for k, c in s.calibrations.items()}
+        apply_clocks(self.session, clocks, reference, kind)
         self.calibration_changed.emit()
 
     # --- shutdown --------------------------------------------------------------------------

@@ -1,4 +1,8 @@
-"""Step 6: the anchor coordinates, the map and the result, into files and the database."""
+"""Step 6: the anchor coordinates, the map and the result, into files and the database.
+
+The procedure is :class:`app.workflow.steps.ExportStep`; the nine files, the PNG and the
+database records are written in the background runner, so the window never freezes.
+"""
 
 from __future__ import annotations
 
@@ -10,11 +14,11 @@ from PySide6.QtWidgets import (QCheckBox, QFileDialog, QGridLayout, QHBoxLayout,
                                QLineEdit, QPushButton)
 
 from app.core.flow import PageId
-from app.errors import UwbcError
 from app.gui.heatmap_image import render_png
+from app.gui.stepdriver import StepRunner
 from app.gui.widgets import FlowPage
 from app.workflow import devicecal as dc
-from app.workflow import exports
+from app.workflow.steps import ExportStep
 
 CHOICES = (("anchors_csv", "anchor coordinates, CSV (id,x,y,z,sigma_x,sigma_y,sigma_z)"),
            ("anchors_json", "anchor coordinates, JSON"),
@@ -56,6 +60,10 @@ class ExportPage(FlowPage):
         self.to_devices = QCheckBox("also store each calibrated device's coefficients in its own "
                                     "memory (delay, clock offset, bias shape, antenna delay)")
         self.body.addWidget(self.to_devices)
+        self.step = ExportStep(ctx.steps, site=ctx.site, renderer=render_png)
+        self.runner = StepRunner(ctx, self.step, ctx.fitter, self)
+        self.runner.changed.connect(self._exported)
+        self.folder_path = Path(self.folder.text())
         self.export_button = QPushButton("Export")
         self.export_button.clicked.connect(self.export)
         self.body.addWidget(self.export_button, 0, Qt.AlignmentFlag.AlignLeft)
@@ -70,36 +78,48 @@ class ExportPage(FlowPage):
             self.folder.setText(path)
 
     def export(self) -> None:
+        """Write the files and the database records in the background (never on this thread)."""
         ctx = self.ctx
         out = ctx.aligned
         if out is None or out.map is None:
             self.report.setText("<span style='color:#b71c1c'>No aligned result to export yet.</span>")
             return
-        folder = Path(self.folder.text()).expanduser()
-        which = [k for k, box in self.boxes.items() if box.isChecked()]
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            files = exports.write_all(folder, out.result, out.map, data=out.data, renderer=render_png,
-                                      pairs=ctx.pairs, delays=ctx.delays,
-                                      calibrations=ctx.session.calibrations, which=which)
-            if ctx.site is not None:
-                exports.save_to_store(ctx.store, ctx.site, out.result, ctx.survey_check,
-                                      ctx.session.devices, ctx.session_id)
-            else:
-                doc = exports.solver.result_document(out.result)
-                ctx.store.save_commissioning(ctx.session.site or "site", doc, session=ctx.session_id)
-        except (UwbcError, OSError) as exc:
-            self.report.setText("<span style='color:#b71c1c'>Export failed: "
-                                f"{html.escape(str(exc))}</span>")
+        if self.runner.pending:
             return
-        ctx.session.exported = tuple(str(p) for p in files.values())
+        ctx.steps.solve = out
+        self.folder_path = Path(self.folder.text()).expanduser()
+        which = [k for k, box in self.boxes.items() if box.isChecked()]
+        self.step.export(self.folder_path, which)
+        self.export_button.setEnabled(False)
+        self.report.setText(f"writing to {html.escape(str(self.folder_path))} ...")
+        self.runner.pump()
+        self.tick()
+
+    def _exported(self) -> None:
+        ctx, step = self.ctx, self.step
+        self.export_button.setEnabled(True)
+        if step.failed:
+            self.report.setText("<span style='color:#b71c1c'>Export failed: "
+                                f"{html.escape(step.failed)}</span>")
+            step.failed = ""
+            return
+        if not step.done:
+            return
+        files = step.files
         written = self._write_devices() if self.to_devices.isChecked() else []
-        items = "".join(f"<li>{html.escape(p.name)}</li>" for p in files.values())
-        devices = (f"<br>Calibration records sent to {', '.join(written)}." if written else "")
-        self.report.setText(f"<b>Written to {html.escape(str(folder))}:</b><ul>{items}</ul>"
+        items = "".join(f"<li>{html.escape(Path(p).name)}</li>" for p in files.values())
+        devices = (f"<br>Calibration records sent to {', '.join(written)}; each device's answer "
+                   "appears in the message line." if written else "")
+        self.report.setText(f"<b>Written to {html.escape(str(self.folder_path))}:</b><ul>{items}</ul>"
                             f"Commissioning result and device calibrations saved in "
                             f"{html.escape(str(ctx.store.path))}.{devices}")
+        if ctx.progress is not None:
+            ctx.progress.finish()
         self.tick()
+
+    def refresh(self) -> None:
+        self.runner.pump()
+        self.busy = self.runner.pending
 
     def _write_devices(self) -> list[str]:
         """Send every measured device its calibration record (queued to its link worker)."""
@@ -114,5 +134,5 @@ class ExportPage(FlowPage):
         return sent
 
     def autopilot(self) -> None:
-        if not self.ctx.session.exported:
+        if not self.ctx.session.exported and not self.runner.pending:
             self.export()

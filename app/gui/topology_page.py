@@ -1,10 +1,10 @@
 """Step 3: topology discovery (paper Section III-B): the tag carried to several stops.
 
-The anchors range to each other all the time; the tag is carried to one stop after the
-other and left there while the anchors range to it. After each stop the topology is solved
-in the background (a new solve replaces a running one) and drawn: anchors and stops in the
-relative frame, the ranging graph coloured by each link's residual (eq. 15). At the end the
-clock offsets of every device are taken from the exchanges' own ratios (eq. 5) and stored.
+The procedure is :class:`app.workflow.steps.TopologyStep` (the same as ``uwbc
+commission``'s: one rule for the end of a stop, the clock offsets at the end); this page
+renders it and forwards the technician's input. After each stop the topology is solved in
+the background (a new solve replaces a running one) and drawn: anchors and stops in the
+relative frame, the ranging graph coloured by each link's residual (eq. 15).
 """
 
 from __future__ import annotations
@@ -15,16 +15,12 @@ import numpy as np
 from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QPushButton,
                                QTableWidget, QTableWidgetItem, QVBoxLayout)
 
-from app.core.flow import MIN_ANCHORS_PER_STOP, MIN_TAG_STOPS, PageId
+from app.core.flow import MIN_PARTNERS, MIN_TAG_STOPS, PageId, ResultStatus
+from app.gui.stepdriver import StepRunner
 from app.gui.views import FloorPlanView
 from app.gui.widgets import FlowPage, ProgressRow
-from app.workflow import devicecal as dc
-from app.workflow import ranges as rg
 from app.workflow import solver
-
-#: Give up waiting for enough anchors at a stop after this long [s].
-STOP_TIMEOUT_S = 30.0
-
+from app.workflow.steps import TopologyStep
 
 def graph_edges(outcome) -> list:
     """[(p, q, normalised residual)] for the floor plan from a solve outcome."""
@@ -76,11 +72,17 @@ class TopologyPage(FlowPage):
         self.instruction.setObjectName("instruction")
         self.instruction.setWordWrap(True)
         buttons.addWidget(self.instruction, 1)
-        self.record_button = QPushButton("Carry the tag there and record" if ctx.simulated
+        self.record_button = QPushButton("Carry the tag and record" if ctx.simulated
                                          else "The tag is at the stop: record")
         self.record_button.clicked.connect(self._record_clicked)
         buttons.addWidget(self.record_button)
-        self.auto_button = QPushButton("Record every stop (simulated technician)")
+        self.finish_button = QPushButton("No more stops")
+        self.finish_button.setToolTip("end the tag stops; the clock offsets are measured next")
+        self.finish_button.clicked.connect(self.no_more_stops)
+        self.finish_button.setVisible(not ctx.simulated)
+        buttons.addWidget(self.finish_button)
+        self.auto_button = QPushButton("Record every stop (simulated)")
+        self.auto_button.setToolTip("the simulated technician carries the tag to every stop")
         self.auto_button.clicked.connect(self.run_all)
         self.auto_button.setVisible(ctx.simulated)
         buttons.addWidget(self.auto_button)
@@ -88,127 +90,93 @@ class TopologyPage(FlowPage):
         self.progress = ProgressRow()
         self.progress.cancelled.connect(self.cancel)
         self.body.addWidget(self.progress)
-        self.k = 0
-        self.current: tuple | None = None
-        self.auto = False
+        stops = list(range(len(ctx.site.tag_path))) if ctx.site is not None else None
+        self.step = TopologyStep(ctx.steps, stops)
+        self.runner = StepRunner(ctx, self.step, ctx.fitter, self)
+        self.runner.changed.connect(self.tick)
         self.solve_run = 0
         self.solves = 0
-        self.clocks_done = False
-        self.started = False
-        self.tag = None
+        self.solved_stops = 0
         ctx.solver.finished.connect(self._solved)
         ctx.solver.failed.connect(self._solve_failed)
         ctx.solver.progressed.connect(self._solve_progress)
-        ctx.hands.finished.connect(self._hands_done)
 
     @property
     def n_stops(self) -> int:
         return len(self.ctx.site.tag_path) if self.ctx.site is not None else 0
 
+    @property
+    def k(self) -> int:
+        return len(self.step.recorded)
+
+    @property
+    def clocks_done(self) -> bool:
+        return self.step.clocks_done
+
     def initializePage(self) -> None:
-        if not self.started:  # once: the devices are mounted; a new phase of data
-            self.started = True
-            self.ctx.new_phase()
-            self.ctx.set_ranging(None)
-            self.tag = self.ctx.tags[0] if self.ctx.tags else None
-            self._instruct()
+        if not self.step.started:  # once: the devices are mounted; a new phase of data
+            self.runner.start()
         super().initializePage()
 
-    def _instruct(self) -> None:
-        if self.tag is None:
-            self.instruction.setText("No tag is connected: connect a tag to carry to the stops.")
-            self.record_button.setEnabled(False)
-            return
-        if self.n_stops and self.k >= self.n_stops:
-            self.instruction.setText(f"All {self.n_stops} stops recorded. The anchors keep "
-                                     "ranging to each other while the topology is solved.")
-            return
-        total = self.n_stops or "as many as you like (at least 4)"
-        self.instruction.setText(f"<b>Stop {self.k + 1}</b> of {total}: carry tag <b>{self.tag}</b> "
-                                 "there, put it down, step away, then press Record.")
-
+    # --- the technician's input ----------------------------------------------------------------
     def run_all(self) -> None:
-        self.auto = True
-        self._next_auto()
+        self.runner.auto = True
+        self.runner.simulate_request()
 
     def _record_clicked(self) -> None:
         if self.ctx.sim is not None:
-            self._next_auto()  # the simulated technician carries the tag to this stop
+            self.runner.simulate_request()  # the simulated technician carries the tag there
         else:
-            self.record_stop()
-
-    def _next_auto(self) -> None:
-        if self.current is not None or self.ctx.sim is None or self.k >= self.n_stops:
-            self.auto = self.auto and self.k < self.n_stops
-            return
-        self.busy = True
-        self._pending_move = self.k
-        self.ctx.hands.start(self.ctx.sim.tag_to_stop, self.tag, self.k)
-
-    def _hands_done(self, run_id: int, value) -> None:
-        if getattr(self, "_pending_move", None) == self.k and self.current is None:
-            self._pending_move = None
             self.record_stop()
 
     def record_stop(self) -> None:
-        if self.current is not None or self.tag is None:
-            return
-        name = rg.stop_id(self.tag, self.k)
-        t = time.monotonic()
-        self.ctx.collector.begin_stop(name, t)
-        dwell = self.ctx.stop_seconds / (self.ctx.speed if self.ctx.simulated else 1.0)
-        self.current = (name, t, dwell)
-        self.busy = True
-        self.record_button.setEnabled(False)
-        self.progress.begin(f"recording at {name}")
+        """The tag is at the stop: record there."""
+        self.step.hands_done(time.monotonic())
+        self.runner.pump()
+
+    def no_more_stops(self) -> None:
+        self.step.no_more_stops(time.monotonic())
+        self.runner.pump()
 
     def cancel(self) -> None:
-        self.auto = False
-        if self.current is not None:
-            self.ctx.collector.end_stop(time.monotonic())
-        self.current = None
-        self.busy = False
-        self.record_button.setEnabled(True)
+        self.runner.cancel()
+        self.step.resume_after_cancel(time.monotonic())
         self.progress.idle("cancelled")
 
+    # --- the timer -----------------------------------------------------------------------------
     def refresh(self) -> None:
-        ctx = self.ctx
-        ex = ctx.collector.snapshot()
-        stops = rg.stop_statuses(ex, ctx.anchors, ctx.tags)
-        ctx.session.stops = stops
-        if self.current is not None:
-            name, t0, dwell = self.current
-            st = stops.get(name)
-            have = st.anchors_with() if st else 0
-            need = min(len(ctx.anchors), MIN_ANCHORS_PER_STOP)
-            elapsed = time.monotonic() - t0
-            self.progress.set(min(1.0, elapsed / (dwell + ctx.collector.settle_s)),
-                              f"{name}: {have} anchors with enough ranges")
-            if (elapsed >= dwell + ctx.collector.settle_s and have >= need) or elapsed > STOP_TIMEOUT_S:
-                self._stop_done(name)
-        ctx.session.anchor_links = rg.anchor_links(ex, ctx.anchors)
-        self._fill(stops)
-
-    def _stop_done(self, name: str) -> None:
-        self.ctx.collector.end_stop(time.monotonic())
-        self.current = None
-        self.k += 1
-        self.record_button.setEnabled(True)
-        self.progress.idle(f"{name} recorded")
-        self._instruct()
-        if len(self.ctx.session.stops) >= MIN_TAG_STOPS - 1:
+        step = self.step
+        self.runner.pump()
+        recording = step.current is not None
+        solving = self.ctx.solver.busy or step.solve_wanted > self.solved_stops
+        # Next waits for the step's end (the clock offsets) and the newest topology solve
+        self.busy = step.started and (not step.done or recording or self.runner.pending or solving)
+        f, text = step.progress
+        if recording:
+            if not self.progress.running:
+                self.progress.begin(text)
+            self.progress.set(f, text)
+        elif self.progress.running:
+            self.progress.idle(f"{step.recorded[-1]} recorded" if step.recorded else "")
+        if step.solve_wanted > self.solved_stops and not self.ctx.solver.busy:
+            self.solved_stops = step.solve_wanted
             self._solve()
-        if self.auto and self.k < self.n_stops:
-            self._next_auto()
-        else:
-            self.auto = False
-            self.busy = self.ctx.solver.busy
-            if self.n_stops and self.k >= self.n_stops:
-                self.record_button.setEnabled(False)
+        if self.runner.auto and not step.todo:
+            self.runner.auto = False
+        text = step.instruction()
+        if step.stops is None and len(step.recorded) >= MIN_TAG_STOPS and step.todo:
+            text += " Press <b>No more stops</b> when the area is covered."
+        if self.instruction.text() != text:
+            self.instruction.setText(text)
+        self.record_button.setEnabled(step.started and bool(step.todo) and not recording
+                                      and not self.runner.pending)
+        self.finish_button.setEnabled(step.started and not recording and len(step.recorded)
+                                      >= MIN_TAG_STOPS and not step.done)
+        self.auto_button.setEnabled(bool(step.todo) and not self.runner.auto)
+        self._fill(self.ctx.session.stops)
 
     def _solve(self) -> None:
         self.solve_run = self.ctx.solve(surveyed=False)
-        self.busy = True
         self.solve_label.setText("solving the topology in the background ...")
 
     def _solve_progress(self, run_id: int, f: float, text: str) -> None:
@@ -234,40 +202,20 @@ class TopologyPage(FlowPage):
             f"Solve {self.solves}: {out.rows} ranges over {out.data.n_rows} links in "
             f"{out.seconds:.1f} s; one range scatters {out.sigma_one_m * 100:.1f} cm. "
             f"Outliers (NLOS or reflections): {outl or 'none'}.")
-        self.busy = self.current is not None or self.auto
-        if not self.auto and self.current is None and self.k >= max(self.n_stops, MIN_TAG_STOPS):
-            self._clocks()
+        self.tick()
 
     def _solve_failed(self, run_id: int, message: str) -> None:
         if run_id == self.solve_run:
-            from app.core.flow import ResultStatus
-
             self.ctx.session.topology = ResultStatus(False, message, False)
             self.solve_label.setText(f"The topology could not be solved yet: {message}")
-            self.busy = self.current is not None or self.auto
-
-    def _clocks(self) -> None:
-        """Clock offsets against the first device, from every exchange of the mounted network."""
-        if self.clocks_done:
-            return
-        ctx = self.ctx
-        ref = ctx.ranging[0]
-        try:
-            clocks = dc.clock_offsets(ctx.collector.snapshot(), ref)
-        except Exception as exc:  # noqa: BLE001 - too little data is shown, not fatal
-            ctx.status_message.emit(f"clock offsets not measured: {exc}")
-            return
-        ctx.set_clock(clocks, ref, "relative")
-        dc.save(ctx.store, ctx.session.devices, {}, clocks, clock_kind="relative",
-                clock_reference=ref, site=ctx.session.site or None, session=ctx.session_id)
-        self.clocks_done = True
 
     def _fill(self, stops) -> None:
         items = sorted(stops.values(), key=lambda s: s.index)
         if self.table.rowCount() != len(items):
             self.table.setRowCount(len(items))
+        need = self.ctx.steps.options.min_ranges_per_link
         for r, st in enumerate(items):
-            cells = (st.id, f"{st.anchors_with()} of {len(self.ctx.anchors)}",
+            cells = (st.id, f"{st.anchors_with(need)} of {len(self.ctx.anchors)}",
                      str(sum(n for _, n in st.ranges_per_anchor)))
             for c, text in enumerate(cells):
                 item = self.table.item(r, c)
@@ -276,11 +224,14 @@ class TopologyPage(FlowPage):
                     self.table.setItem(r, c, item)
                 if item.text() != text:
                     item.setText(text)
-        few = [a for a in self.ctx.anchors if len(self.ctx.session.anchor_links.get(a, ())) < 3]
-        n_links = sum(len(v) for v in self.ctx.session.anchor_links.values()) // 2
-        self.links.setText(f"Anchor-to-anchor links with enough ranges: {n_links}"
-                           + (f" (too few for {', '.join(few)})" if few else ""))
+        links = self.ctx.session.anchor_links
+        few = [a for a in self.ctx.anchors if len(links.get(a, ())) < MIN_PARTNERS]
+        n_links = sum(len(v) for v in links.values()) // 2
+        text = (f"Anchor-to-anchor links with enough ranges: {n_links}"
+                + (f" (too few for {', '.join(few)})" if few else ""))
+        if self.links.text() != text:
+            self.links.setText(text)
 
     def autopilot(self) -> None:
-        if self.k < self.n_stops:
+        if self.step.todo:
             self.run_all()

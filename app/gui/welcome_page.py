@@ -5,7 +5,7 @@ from __future__ import annotations
 import html
 
 from PySide6.QtCore import Qt
-from PySide6.QtWidgets import QLabel
+from PySide6.QtWidgets import QButtonGroup, QLabel, QRadioButton
 
 from app.core.flow import PageId
 from app.gui.widgets import FlowPage
@@ -61,4 +61,29 @@ class WelcomePage(FlowPage):
         db.setObjectName("small")
         db.setWordWrap(True)
         self.body.addWidget(db)
+        self.resume_button = QRadioButton("")
+        self.new_button = QRadioButton("New site (start from the first step)")
+        group = QButtonGroup(self)
+        group.addButton(self.resume_button)
+        group.addButton(self.new_button)
+        self.body.addWidget(self.resume_button)
+        self.body.addWidget(self.new_button)
+        self.runs = ctx.open_runs()
+        if self.runs:
+            run = self.runs[0]
+            step = PageId(run.step).name.lower().replace("_", " ") if run.step in PageId._value2member_map_ else "start"
+            when = run.updated_at.replace("T", " ")[:16]
+            name = run.site or "the real-device site"
+            self.resume_button.setText(f"Resume site {name} (step {step} reached, {when} UTC): "
+                                       "what was recorded is not recorded again")
+            self.resume_button.setChecked(True)
+        else:
+            self.resume_button.setVisible(False)
+            self.new_button.setVisible(False)
+            self.new_button.setChecked(True)
         self.body.addStretch(1)
+
+    def validatePage(self) -> bool:
+        """Next: resume the run offered, or begin a new one."""
+        self.ctx.begin_run(resume=bool(self.runs) and self.resume_button.isChecked())
+        return True

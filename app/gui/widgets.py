@@ -13,6 +13,8 @@ from app.core.flow import TITLES, PageId, Verdict
 
 #: Pages re-read the session and their data this often [ms] (not once per message).
 REFRESH_MS = 200
+#: The message line shows this many of the newest messages.
+MESSAGE_LINES = 3
 
 
 class VerdictPanel(QLabel):
@@ -27,7 +29,7 @@ class VerdictPanel(QLabel):
         self._last = None
 
     def show_verdict(self, v: Verdict, ok_text: str = "Ready: press Next.") -> None:
-        key = (v.ok, v.blockers, v.warnings, ok_text)
+        key = (v.ok, v.blockers, v.warnings, v.notes, ok_text)
         if key == self._last:
             return
         self._last = key
@@ -38,6 +40,8 @@ class VerdictPanel(QLabel):
             parts.append(f"<div style='color:#8d6e00'>&#9888; {html.escape(w, quote=False)}</div>")
         if len(v.warnings) > 6:
             parts.append(f"<div style='color:#8d6e00'>... and {len(v.warnings) - 6} more notes</div>")
+        for n in v.notes[:3]:
+            parts.append(f"<div style='color:#37474f'>&#8505; {html.escape(n, quote=False)}</div>")
         if v.ok:
             text = html.escape(ok_text, quote=False)
             parts.insert(0, f"<div style='color:#1b5e20'><b>&#10003; {text}</b></div>")
@@ -114,8 +118,16 @@ class FlowPage(QWizardPage):
         outer.addWidget(self.banner)
         self.body = QVBoxLayout()
         outer.addLayout(self.body, 1)
+        self.message_line = QLabel("")
+        self.message_line.setObjectName("messages")
+        self.message_line.setWordWrap(True)
+        self.message_line.setTextFormat(Qt.TextFormat.RichText)
+        self.message_line.setVisible(False)
+        outer.addWidget(self.message_line)
         self.verdict = VerdictPanel()
         outer.addWidget(self.verdict)
+        self._recent: list[tuple[str, str]] = []
+        ctx.status_message.connect(self._status)
         self.busy = False
         self._complete = False
         self.timer = QTimer(self)
@@ -128,6 +140,17 @@ class FlowPage(QWizardPage):
 
     def cleanupPage(self) -> None:
         self.timer.stop()
+
+    def _status(self, text: str) -> None:
+        """A message of the commissioning (a step, a link, a device command): the newest 3."""
+        level = "error" if text.startswith("Problem: ") else (
+            "warning" if text.startswith(("Note: ", "Check: ")) else "info")
+        self._recent = (self._recent + [(level, text)])[-MESSAGE_LINES:]
+        colours = {"error": "#b71c1c", "warning": "#8d6e00", "info": "#37474f"}
+        self.message_line.setText("".join(
+            f"<div style='color:{colours[lv]}'>{html.escape(t, quote=False)}</div>"
+            for lv, t in self._recent))
+        self.message_line.setVisible(True)
 
     def verdict_now(self) -> Verdict:
         return self.ctx.flow.check(self.page_id, self.ctx.session)

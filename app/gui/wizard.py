@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 
 from PySide6.QtCore import QSettings
-from PySide6.QtWidgets import QWizard
+from PySide6.QtWidgets import QMessageBox, QWizard
 
 from app.core.flow import PageId
 from app.gui.connect_page import ConnectPage
@@ -54,6 +54,8 @@ class CommissioningWizard(QWizard):
         # page change (which some platforms, like the offscreen one, warn about).
         self.setMinimumSize(1000, 700)
         self._closed = False
+        #: Ask before closing with unsaved work (off for the autopilot and the tests).
+        self.ask_before_closing = True
         self._restore()
 
     def _page_changed(self, pid: int) -> None:
@@ -92,10 +94,31 @@ class CommissioningWizard(QWizard):
                     v.stop()
         self.ctx.shutdown()
 
+    def may_close(self) -> bool:
+        """True when nothing unsaved would be left behind, or the technician says so."""
+        if self._closed or not self.ask_before_closing or not self.ctx.unsaved:
+            return True
+        answer = QMessageBox.question(
+            self, "Close the commissioning?",
+            "The result is not exported yet. What was recorded is kept in the calibration "
+            "database: start the wizard again and choose Resume to go on from here.\n\n"
+            "Close the wizard now?",
+            QMessageBox.StandardButton.Close | QMessageBox.StandardButton.Cancel,
+            QMessageBox.StandardButton.Cancel)
+        return answer == QMessageBox.StandardButton.Close
+
+    def reject(self) -> None:
+        """Esc and Cancel: ask first when there is unsaved work."""
+        if self.may_close():
+            super().reject()
+
     def done(self, result: int) -> None:
         self.shutdown()
         super().done(result)
 
     def closeEvent(self, event) -> None:
+        if not self.may_close():
+            event.ignore()
+            return
         self.shutdown()
         super().closeEvent(event)

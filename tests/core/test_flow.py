@@ -128,7 +128,10 @@ def test_delays_from_the_database_are_said_so():
     s = _ready_session()
     s.calibrations["A2"] = DeviceCal("A2", 0.3, 0.02, "database")
     v = Flow().check(PageId.DEVICE_CAL, s)
-    assert v.ok and any(w.startswith("A2: hardware delay from the calibration database") for w in v.warnings)
+    # information, not a warning: nothing to do about it
+    assert v.ok and v.notes == ("A2: hardware delay from the calibration database (calibrated "
+                                "before for this configuration)",)
+    assert not any("calibration database" in w for w in v.warnings)
 
 
 def test_topology_needs_enough_tag_stops_seen_by_enough_anchors():
@@ -196,6 +199,26 @@ def test_export_is_done_when_something_was_exported():
     assert Flow().first_blocked(s)[0] == PageId.EXPORT
 
 
+#: What takes each step's completeness away from a complete session, and the words that say so.
+_BREAK = {
+    PageId.CONNECT: (lambda s: setattr(s, "devices", ()), "no device is connected"),
+    PageId.DEVICE_CAL: (lambda s: s.calibrations.pop("A2"), "A2 has no hardware delay"),
+    PageId.TOPOLOGY: (lambda s: setattr(s, "stops", {}), "0 of at least 4 tag stops"),
+    PageId.SURVEY: (lambda s: setattr(s, "survey", None), "enter the surveyed positions"),
+    PageId.UNCERTAINTY: (lambda s: setattr(s, "result", None), "no solve with the survey"),
+    PageId.EXPORT: (lambda s: setattr(s, "exported", ()), "nothing exported"),
+}
+
+
 @pytest.mark.parametrize("page", list(PageId))
-def test_every_page_has_a_rule(page):
-    assert isinstance(Flow().check(page, _ready_session()).ok, bool)
+def test_every_page_has_a_rule_that_can_block_it(page):
+    s = _ready_session()
+    v = Flow().check(page, s)
+    assert v.ok and v.blockers == ()
+    if page == PageId.WELCOME:
+        return
+    breaker, words = _BREAK[page]
+    breaker(s)
+    v = Flow().check(page, s)
+    assert not v.ok and any(words in b for b in v.blockers), v.blockers
+    assert Flow().first_blocked(s)[0] <= page

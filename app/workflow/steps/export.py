@@ -9,13 +9,17 @@ from __future__ import annotations
 from pathlib import Path
 
 from app.core.flow import PageId
-from app.workflow import exports
+from app.workflow import exports, solver
 from app.workflow.steps.base import Step, Task
 
 
 def export_task(out_dir, outcome, *, store, site, survey_check, devices, session_id, pairs,
-                delays, calibrations, renderer=None, which=None, progress=None) -> dict:
-    """Write the files into ``out_dir`` and the records into ``store``; {kind: path}."""
+                delays, calibrations, renderer=None, which=None, site_name: str = "site",
+                progress=None, should_stop=None) -> dict:
+    """Write the files into ``out_dir`` and the records into ``store``; {kind: path}.
+
+    ``site`` None (real devices, no site file): only the result is saved, under ``site_name``.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = exports.write_all(out, outcome.result, outcome.map, data=outcome.data,
@@ -23,6 +27,9 @@ def export_task(out_dir, outcome, *, store, site, survey_check, devices, session
                               calibrations=calibrations, which=which)
     if store is not None and site is not None:
         exports.save_to_store(store, site, outcome.result, survey_check, devices, session_id)
+    elif store is not None:
+        store.save_commissioning(site_name or "site", solver.result_document(outcome.result),
+                                 session=session_id)
     return files
 
 
@@ -44,7 +51,8 @@ class ExportStep(Step):
                      "devices": ctx.session.devices, "session_id": ctx.store_session,
                      "pairs": list(ctx.pairs), "delays": ctx.delays,
                      "calibrations": dict(ctx.session.calibrations), "renderer": self.renderer,
-                     "which": which})
+                     "which": which, "site_name": ctx.session.site or "site",
+                     "progress": None, "should_stop": None})
 
     def export(self, out_dir, which=None) -> None:
         """Ask for the export (the driver runs :attr:`task`)."""
@@ -52,6 +60,7 @@ class ExportStep(Step):
             self.fail("no aligned result to export yet")
             return
         self.started = True
+        self.done = False
         self.failed = ""
         self.progress = (0.0, f"writing the files to {out_dir} ...")
         self.task = self.export_task(out_dir, which)
