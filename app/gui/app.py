@@ -98,6 +98,7 @@ class Autopilot(QObject):
         page.tick()
         self._shoot(page)
         if self.wizard.nextId() == -1:
+            self.watch.stop()  # closing (threads, the simulator) is not the GUI at work
             self.finished = True
             self.wizard.accept()
             return

@@ -29,6 +29,7 @@ from app.workflow.simsite import SimulatedSite
 from app.workflow.station import config_key
 from app.workflow.steps import (ConnectStep, RunProgress, SolveOutcome, StepContext, StepOptions,
                                 apply_clocks, known_delays, solve_task, take_outcome)
+from app.workflow.steps.writer import DeferredWriter
 
 __all__ = ["Commissioning", "SolveOutcome", "solve_task"]
 
@@ -87,7 +88,10 @@ class Commissioning(QObject):
         self.messages: list[tuple[str, str]] = []
         self.progress: RunProgress | None = None
         dwell_s = stop_seconds / (speed if self.simulated else 1.0)
+        #: Database writes of the steps, off the GUI thread and in order.
+        self.writer = DeferredWriter()
         self.steps = StepContext(session=self.session, flow=self.flow, store=store, station=self,
+                                 defer=self.writer,
                                  options=StepOptions(pair_exchanges=dc.PAIR_EXCHANGES,
                                                      stop_dwell_s=dwell_s, timeout_s=60.0),
                                  avoid=({frozenset((n.a, n.b)) for n in self.site.nlos}
@@ -121,7 +125,7 @@ class Commissioning(QObject):
         """Resume the newest unfinished run of this site, or begin a new one."""
         if self.progress is None:
             self.progress = RunProgress.open(self.store, "wizard", self.session.site, "",
-                                             fresh=not resume)
+                                             fresh=not resume, defer=self.writer)
             self.steps.progress = self.progress
             if self.progress.resumed:
                 self.say("info", f"resuming the run of {self.session.site or 'this site'}: "
@@ -143,6 +147,11 @@ class Commissioning(QObject):
         (log.warning if level in ("warning", "error") else log.info)("%s", text)
         prefix = {"warning": "Note: ", "error": "Problem: ", "question": "Check: "}.get(level, "")
         self.status_message.emit(prefix + text)
+
+    def show_write_errors(self) -> None:
+        """Database writes that failed in the background, said on the page (the timers call it)."""
+        for text in self.writer.take_errors():
+            self.say("error", f"the calibration database refused a write: {text}")
 
     def _on_command(self, device: str, what: str, ok: bool, message: str) -> None:
         if not ok:
@@ -290,6 +299,7 @@ class Commissioning(QObject):
         self.hub.shutdown()
         if self.sim is not None:
             self.sim.close()
+        self.writer.close()  # every recorded pair and stop is in the database before it closes
         if self.session_id is not None:
             try:
                 self.store.end_session(self.session_id, received=len(self.collector))

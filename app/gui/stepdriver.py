@@ -103,6 +103,7 @@ class StepRunner(QObject):
     def pump(self) -> None:
         """Poll the step, start what it asks for, pass its messages on (cheap; the timer's)."""
         step = self.step
+        self.ctx.show_write_errors()
         if not step.started:
             return
         sim = self.ctx.sim

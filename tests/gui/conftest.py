@@ -18,6 +18,7 @@ def wizard(qtbot, tmp_path):
 
     make_app()
     w = build_wizard(None, str(tmp_path / "db.sqlite"))
+    w.ask_before_closing = False  # the tests close it with unsaved work
     qtbot.addWidget(w)
     yield w
     w.shutdown()

@@ -27,6 +27,7 @@ def live(qapp, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("live")
     site = small_site(tmp / "small.json")
     w = build_wizard(site, str(tmp / "db.sqlite"), speed=2.0, stop_seconds=1.5)
+    w.ask_before_closing = False
     w.show()
     yield {"wizard": w, "site": load_site(site), "tmp": tmp}
     w.shutdown()
@@ -130,8 +131,9 @@ def test_export_writes_the_files_and_the_database(live, qtbot):
     page.to_devices.setChecked(True)
     acks = []
     w.ctx.hub.command_finished.connect(lambda dev, what, ok, msg: acks.append((dev, what, ok)))
-    page.export()
-    assert page.isComplete()
+    page.export()  # in the background: the window stays responsive
+    assert not page.isComplete()
+    qtbot.waitUntil(page.isComplete, timeout=WAIT_MS)
     measured = {d for d, c in w.ctx.session.calibrations.items() if c.source == "measured"}
     qtbot.waitUntil(lambda: {d for d, what, ok in acks if what == "write calibration" and ok}
                     == measured, timeout=WAIT_MS)

@@ -132,6 +132,8 @@ class StepContext:
     solve: Any = None
     survey: Any = None
     warnings: list = field(default_factory=list)
+    #: How database writes are done: ``defer(fn, *args, **kwargs)`` (app.workflow.steps.writer).
+    defer: Callable = field(default=lambda fn, *a, **kw: fn(*a, **kw))
 
     @property
     def anchors(self) -> list[str]:

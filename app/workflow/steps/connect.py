@@ -31,7 +31,7 @@ class ConnectStep(Step):
         ctx = self.ctx
         for ident in idents:
             self.identities[ident.id] = ident
-        remember_devices(ctx.store, list(idents))
+        ctx.defer(remember_devices, ctx.store, list(idents))
         ordered = sorted(self.identities.values(), key=lambda i: (self.order.get(i.id, 999), i.id))
         devices = statuses(ordered, ctx.store if use_database else None)
         prog = ctx.progress

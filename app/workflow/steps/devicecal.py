@@ -244,8 +244,10 @@ class DeviceCalStep(Step):
             for p in result.flagged:
                 self.say(f"pair {p.a}-{p.b} left out (laser {p.true_m:.3f} m, the others say "
                          f"{p.expected_true_m:.3f} m)", "warning")
-            n = dc.save(ctx.store, s.devices, s.calibrations, {}, clock_kind="", clock_reference="",
-                        site=s.site or None, session=ctx.store_session)
+            ctx.defer(dc.save, ctx.store, s.devices, s.calibrations, {}, clock_kind="",
+                      clock_reference="", site=s.site or None, session=ctx.store_session)
+            n = 2 * sum(1 for d in s.devices if d.usb and d.eui64 and s.calibrations.get(d.id)
+                        and s.calibrations[d.id].source == "measured")
             for c in s.calibrations.values():
                 self.say(f"{c.id:<6} hw delay {c.delay_ns:+.3f} +- {c.std_ns:.3f} ns ({c.source})")
             self.say(f"device calibration stored in the database ({n} records)")

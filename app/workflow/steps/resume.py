@@ -53,8 +53,10 @@ class RunProgress:
     resumed : True when the run existed before (a resumed run).
     """
 
-    def __init__(self, store, run_id: int, resumed: bool = False) -> None:
+    def __init__(self, store, run_id: int, resumed: bool = False, defer=None) -> None:
         self.store = store
+        #: How writes are done: at once (headless) or queued to a worker (the wizard).
+        self.defer = defer or (lambda fn, *a, **kw: fn(*a, **kw))
         self.run_id = int(run_id)
         self.resumed = resumed
         rec = store.run(run_id)
@@ -62,14 +64,14 @@ class RunProgress:
         self.step = PageId(rec.step) if rec.step in PageId._value2member_map_ else PageId.WELCOME
 
     @classmethod
-    def open(cls, store, kind: str, site: str, out_dir: str = "", *, fresh: bool = False
-             ) -> "RunProgress":
+    def open(cls, store, kind: str, site: str, out_dir: str = "", *, fresh: bool = False,
+             defer=None) -> "RunProgress":
         """The unfinished run with this key (resumed), or a new one."""
         rec = None if fresh else store.find_run(kind, site, out_dir)
         if rec is not None:
             store.mark_resumed(rec.id)
-            return cls(store, rec.id, resumed=True)
-        return cls(store, store.begin_run(kind, site, out_dir))
+            return cls(store, rec.id, resumed=True, defer=defer)
+        return cls(store, store.begin_run(kind, site, out_dir), defer=defer)
 
     # --- state -----------------------------------------------------------------------------
     def save_state(self, ctx, step: PageId) -> None:
@@ -86,12 +88,12 @@ class RunProgress:
                 **asdict(s.result), "worst_sigma3_m": _num(s.result.worst_sigma3_m)},
             "exported": list(s.exported),
         })
-        self.store.save_run_state(self.run_id, int(self.step), self.state)
+        self.defer(self.store.save_run_state, self.run_id, int(self.step), dict(self.state))
 
     def remember(self, **values: Any) -> None:
         """Keep more of the state (JSON values), written with the next save."""
         self.state.update(values)
-        self.store.save_run_state(self.run_id, int(self.step), self.state)
+        self.defer(self.store.save_run_state, self.run_id, int(self.step), dict(self.state))
 
     def devices(self) -> tuple[DeviceStatus, ...]:
         return tuple(DeviceStatus(**d) for d in self.state.get("devices", ()))
@@ -110,11 +112,11 @@ class RunProgress:
         return {k: (float(v[0]), _nan(v[1])) for k, v in known.items()}
 
     def finish(self) -> None:
-        self.store.finish_run(self.run_id)
+        self.defer(self.store.finish_run, self.run_id)
 
     # --- pairs -------------------------------------------------------------------------------
     def put_pair(self, rec: PairRecording) -> None:
-        self.store.put_item(self.run_id, "pair", f"{rec.a}-{rec.b}",
+        self.defer(self.store.put_item, self.run_id, "pair", f"{rec.a}-{rec.b}",
                             {"a": rec.a, "b": rec.b, "true_m": rec.true_m},
                             {"measured_m": rec.measured_m, "rssi_dbm": rec.rssi_dbm})
 
@@ -125,7 +127,7 @@ class RunProgress:
 
     # --- tag stops ---------------------------------------------------------------------------
     def put_stop(self, name: str, index: int, chunk: Exchanges) -> None:
-        self.store.put_item(self.run_id, "stop", name,
+        self.defer(self.store.put_item, self.run_id, "stop", name,
                             {"index": int(index), "ids": list(chunk.ids), "stops": list(chunk.stops)},
                             {k: getattr(chunk, k) for k in _EX_ARRAYS})
 
@@ -140,7 +142,7 @@ class RunProgress:
 
     # --- clocks --------------------------------------------------------------------------------
     def put_clocks(self, clocks: dict[str, ClockEstimate], reference: str, kind: str) -> None:
-        self.store.put_item(self.run_id, "clocks", "clocks",
+        self.defer(self.store.put_item, self.run_id, "clocks", "clocks",
                             {"reference": reference, "kind": kind,
                              "clocks": {k: asdict(c) for k, c in clocks.items()}})
 

@@ -213,8 +213,8 @@ class TopologyStep(Step):
         if clocks:
             apply_clocks(s, clocks, ref, kind)
         if clocks and save:
-            dc.save(ctx.store, s.devices, {}, clocks, clock_kind=kind, clock_reference=ref,
-                    site=s.site or None, session=ctx.store_session)
+            ctx.defer(dc.save, ctx.store, s.devices, {}, clocks, clock_kind=kind,
+                      clock_reference=ref, site=s.site or None, session=ctx.store_session)
             if ctx.progress is not None:
                 ctx.progress.put_clocks(clocks, ref, kind)
             what = "absolute (reference clock on" if kind == "absolute" else "relative to"
