@@ -125,6 +125,14 @@ class ConnectPage(FlowPage):
         radio = sorted(i for i in ex.ids if i not in usb)
         self.heard.setText(("Heard over the air (not on USB): " + ", ".join(radio)) if radio else "")
 
+    def validatePage(self) -> bool:
+        """Next: the devices are taken (kept in the run's state for a resume)."""
+        step = self.ctx.connect_step
+        step.failed = ""
+        step.accept()
+        step.take_messages()  # the verdict panel showed them already
+        return True
+
     def verdict_now(self):
         v = super().verdict_now()
         if self.errors and not self.ctx.session.devices:

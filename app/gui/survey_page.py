@@ -85,8 +85,19 @@ class SurveyPage(FlowPage):
 
     def initializePage(self) -> None:
         if self.table.rowCount() == 0:
-            self.fill([[a, "", "", "", ""] for a in self.ctx.anchors])
+            prog = self.ctx.progress
+            stored = prog.state.get("survey_rows") if prog is not None else None
+            if stored and {r[0] for r in stored} == set(self.ctx.anchors):
+                self.fill([list(map(str, r)) for r in stored])  # typed before this run resumed
+            else:
+                self.fill([[a, "", "", "", ""] for a in self.ctx.anchors])
         super().initializePage()
+
+    def validatePage(self) -> bool:
+        """Next: the survey as typed is kept for a resumed run."""
+        if self.ctx.progress is not None:
+            self.ctx.progress.remember(survey_rows=self.rows())
+        return True
 
     def rows(self) -> list[list[str]]:
         out = []

@@ -27,6 +27,9 @@ class StallWatch(QObject):
         self.worst_cpu_at = ""
         self.worst_gap_at = ""
         self.beats = 0
+        #: (processor seconds, where) of every beat over ``report_s``.
+        self.slow: list[tuple[float, str]] = []
+        self.report_s = 0.05
         self.timer = QTimer(self)
         self.timer.setInterval(interval_ms)
         self.timer.timeout.connect(self._beat)
@@ -45,6 +48,8 @@ class StallWatch(QObject):
         used = cpu - self._cpu
         self._wall, self._cpu = wall, cpu
         self.beats += 1
+        if used > self.report_s:
+            self.slow.append((used, self.where()))
         if used > self.worst_cpu_s:
             self.worst_cpu_s, self.worst_cpu_at = used, self.where()
         if gap > self.worst_gap_s:

@@ -62,3 +62,15 @@ def recorded(log: str) -> tuple[set[str], set[str]]:
     pairs = set(re.findall(r"\s([A-Z]\w*-[A-Z]\w*): laser ", log))
     stops = set(re.findall(r"\s(\w+@\d+) recorded", log))
     return pairs, stops
+
+
+def stored(db: Path, kind: str) -> tuple[set[str], set[str]]:
+    """(pairs, tag stops) the database holds for the unfinished run of ``kind``."""
+    from app.store import CalibrationStore
+
+    with CalibrationStore(db) as store:
+        runs = store.open_runs(kind)
+        if not runs:
+            return set(), set()
+        return ({it.name for it in store.items(runs[0].id, "pair")},
+                {it.name for it in store.items(runs[0].id, "stop")})

@@ -19,7 +19,7 @@ import pytest
 from app.core.site import load_site
 from app.resources import DEMO_SITE
 from app.store import CalibrationStore
-from tests.workflow.resumehelp import recorded, run_killed_at, run_to_end
+from tests.workflow.resumehelp import recorded, run_killed_at, run_to_end, stored
 
 #: chi-square quantile for 3 degrees of freedom at 99.73 % (the "3-sigma" ellipsoid).
 CHI2_3_3SIGMA = 14.16
@@ -32,6 +32,8 @@ def test_killed_run_resumes_without_recording_twice(tmp_path, percent):
     out, db = tmp_path / "out", tmp_path / "calibration.db"
     first, _ = run_killed_at(out, db, percent)
     assert not (out / "result.json").exists()
+    had_pairs, had_stops = stored(db, "commission")
+    assert had_pairs == recorded(first)[0]  # headless, a pair is said once it is stored
     proc, _ = run_to_end(out, db)
     assert proc.returncode == 0, proc.stderr[-3000:]
     second = proc.stderr
