@@ -3,7 +3,7 @@
 A 10 ms QTimer on the GUI thread measures, between two beats, the processor time the GUI
 thread spent (app.gui.watchdog.StallWatch): the cost of whatever the event loop ran in
 between, whatever the machine's load. Exports, fits, solves, clock offsets and database
-writes run elsewhere; the test fails when the GUI thread was busy for more than 50 ms at once.
+writes run elsewhere; a beat with more than 50 ms of GUI-thread work fails.
 """
 
 from __future__ import annotations
@@ -15,26 +15,43 @@ from tests.gui.conftest import small_site
 LIMIT_S = 0.050
 
 
-@pytest.mark.xfail(strict=False, reason="known: on the uncertainty page a new map costs 70-100 ms "
-                   "of GUI time (pyqtgraph redraw and paint of the heatmap and elevation views "
-                   "in one event-loop pass); every other page stays under 50 ms")
-def test_no_gui_thread_call_takes_more_than_50_ms(qapp, qtbot, tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def watched(qapp, tmp_path_factory):
+    import os
+
     from app.gui.app import Autopilot, build_wizard, make_app
 
-    monkeypatch.chdir(tmp_path)  # the autopilot exports into ./commissioning
-    make_app()
-    site = small_site(tmp_path / "small.json")
-    w = build_wizard(site, str(tmp_path / "db.sqlite"), speed=2.0, stop_seconds=1.5)
-    pilot = Autopilot(w, None)
-    pilot.start()
-    w.show()
+    tmp = tmp_path_factory.mktemp("responsive")
+    here = os.getcwd()
+    os.chdir(tmp)  # the autopilot exports into ./commissioning
     try:
-        qtbot.waitUntil(lambda: pilot.finished or bool(pilot.error), timeout=280_000)
+        make_app()
+        w = build_wizard(small_site(tmp / "small.json"), str(tmp / "db.sqlite"), speed=2.0,
+                         stop_seconds=1.5)
+        pilot = Autopilot(w, None)
+        pilot.start()
+        w.show()
+        from pytestqt.qtbot import QtBot
+
+        try:
+            QtBot(None).waitUntil(lambda: pilot.finished or bool(pilot.error), timeout=280_000)
+        finally:
+            pilot.watch.stop()
+            w.shutdown()
     finally:
-        pilot.watch.stop()
-        w.shutdown()
+        os.chdir(here)
     assert pilot.finished, pilot.error
-    assert pilot.watch.beats > 1000  # it watched the whole run
-    slow = sorted(pilot.watch.slow, reverse=True)
-    assert not [p for _, p in slow if p != "uncertainty"], slow  # the pages with step controllers
-    assert pilot.watch.worst_cpu_s <= LIMIT_S, (pilot.watch.summary(), slow[:10])
+    return pilot.watch
+
+
+def test_the_step_pages_never_keep_the_gui_thread_busy_for_50_ms(watched):
+    assert watched.beats > 1000  # it watched the whole run
+    slow = sorted(watched.slow, reverse=True)
+    assert not [p for _, p in slow if p != "uncertainty"], (watched.summary(), slow[:10])
+
+
+@pytest.mark.xfail(strict=False, reason="known: on the uncertainty page a new map costs 70-100 ms "
+                   "of GUI time (pyqtgraph redraw and paint of the heatmap and elevation views "
+                   "in one event-loop pass)")
+def test_no_gui_thread_call_takes_more_than_50_ms(watched):
+    assert watched.worst_cpu_s <= LIMIT_S, (watched.summary(), sorted(watched.slow)[-10:])
