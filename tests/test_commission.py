@@ -170,7 +170,8 @@ def test_known_devices_skip_calibration_and_the_quality_check_fails_after_writin
                     timeout=240)
     assert proc.returncode == 1, proc.stderr[-2000:]
     assert "not calibrated again" in proc.stderr
-    assert "pair 1/" not in proc.stderr
+    assert "hardware delays in force" in proc.stderr
+    assert " laser " not in proc.stderr and "pair 1 of" not in proc.stderr  # no pair recorded
     assert "--max-sigma3" in proc.stderr.strip().splitlines()[-1]
     rows = _rows(out / "device_calibration.csv")
     assert rows and all(r["source"] == "database" for r in rows)

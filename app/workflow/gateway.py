@@ -28,7 +28,8 @@ from app.link import protocol as P
 from app.workflow import devicecal as dc
 from app.workflow.bench import run_bench
 from app.workflow.collect import Collector, Exchanges
-from app.workflow.commission import _Run, _median, _require
+from app.workflow.procedural import ProceduralRun as _Run
+from app.workflow.procedural import _median, _require
 from app.core.flow import PageId
 from app.workflow.station import Station, identify, remember_devices, statuses
 
