@@ -104,7 +104,7 @@ def _ctx(tmp_path, **opts):
 
 def _stop_rows(anchors, tag, n_each, t):
     return [{"side": "initiator", "initiator": a, "responder": tag, "range_m": 5.0,
-             "time_s": t + 0.001 * k, "rssi_dbm": -80.0}
+             "time_s": t + 0.001 * k, "rssi_dbm": -80.0, "reported_ppm": 0.0}
             for k in range(n_each) for a in anchors]
 
 
