@@ -7,6 +7,7 @@ import csv
 import sys
 from pathlib import Path
 
+from app.core.outputs import check_output, csv_row
 from app.store import CalibrationStore, default_db_path
 from app.store.listing import COLUMNS, DeviceRow, device_table
 
@@ -69,11 +70,14 @@ def print_csv(rows: list[DeviceRow], out=sys.stdout) -> None:
     w = csv.writer(out, lineterminator="\n")
     w.writerow(COLUMNS)
     for r in rows:
-        w.writerow([_cell(getattr(r, c)) for c in COLUMNS])
+        w.writerow(csv_row(_cell(getattr(r, c)) for c in COLUMNS))
 
 
 def run(args: argparse.Namespace) -> int:
     path = args.db if args.db is not None else default_db_path()
+    if args.export is not None:
+        # Refused before the database is opened: the export must never replace it.
+        check_output(args.export, [path, args.import_file], "fleet export")
     if args.import_file is None and not (path.exists() and path.stat().st_size > 0):
         # Listing or exporting never creates a database.
         if args.export is not None:

@@ -33,7 +33,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+#: Longest recording one command accepts [s] (one day).
+MAX_SECONDS = 86_400.0
+
+
+def _finish(*steps) -> None:
+    """Run every clean-up step; re-raise the first failure after all have run."""
+    first: BaseException | None = None
+    for step in steps:
+        if step is None:
+            continue
+        try:
+            step()
+        except Exception as exc:  # noqa: BLE001 - re-raised below, after the other steps
+            if first is None:
+                first = exc
+            else:
+                log.warning("clean-up after a failed step also failed: %s", exc)
+    if first is not None:
+        raise first
+
+
 def run(args: argparse.Namespace) -> int:
+    from app.core.outputs import check_output
     from app.errors import InputError
     from app.link.discovery import candidate_ports, read_ports_file
     from app.link.recorder import CsvSpool, Progress, Recorder
@@ -42,9 +64,11 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.seconds > 0:
         raise InputError(f"--seconds {args.seconds}: expected a positive duration")
-    out = Path(args.output)
-    if not out.parent.is_dir():
-        raise InputError(f"{out}: folder {out.parent} does not exist")
+    if not args.seconds <= MAX_SECONDS:
+        raise InputError(f"--seconds {args.seconds}: at most {MAX_SECONDS:.0f} s (one day) per recording")
+    db_path = Path(args.db) if args.db else default_db_path()
+    # Checked before any port is opened: the CSV must never replace the database or an input.
+    out = check_output(args.output, [db_path, args.ports_file], "exchanges CSV")
     if args.ports and args.ports_file:
         by_id = {c.device_id: c.path for c in read_ports_file(args.ports_file)}
         ports = [c.path for c in candidate_ports([by_id.get(p, p) for p in args.ports], scan=args.scan)]
@@ -52,14 +76,14 @@ def run(args: argparse.Namespace) -> int:
         ports = [c.path for c in candidate_ports(args.ports, args.ports_file, scan=args.scan)]
     if not ports:
         raise InputError("no port to record from: give PORT..., --ports-file or --scan")
-    store = CalibrationStore(Path(args.db) if args.db else default_db_path())
+    store = CalibrationStore(db_path)
     stop = threading.Event()
 
     def progress(p: Progress) -> None:
         print(f"uwbc record: {p.elapsed_s:6.1f} s  {p.exchanges} exchanges  {p.rate_per_s:.0f}/s  "
               f"lost {p.lost}  ports {p.connected}/{p.ports}", file=sys.stderr, flush=True)
 
-    spool = CsvSpool(out)
+    spool = CsvSpool(out, inputs=[db_path, args.ports_file])
     rec = Recorder(ports, None, link_factory=lambda name: SerialLink(name, args.baud),
                    progress=progress, should_stop=stop.is_set, sink=spool)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -85,16 +109,14 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-        rec.close()
-        if opened:
-            spool.finish()
-        else:
-            spool.discard()
-        if writer is not None:
-            writer.close()
-        if sid is not None:
-            store.end_session(sid, received=rec.exchanges, lost=rec.lost, meta={"ports_summary": rec.summary()})
-        store.close()
+        # Each step runs even when an earlier one fails (a locked database): the CSV of what
+        # was recorded is written first, whatever happens to the journal.
+        _finish(rec.close, lambda: spool.finish() if opened else spool.discard(),
+                writer.close if writer is not None else None,
+                (lambda: store.end_session(sid, received=rec.exchanges, lost=rec.lost,
+                                           meta={"ports_summary": rec.summary()}))
+                if sid is not None else None,
+                store.close)
     how = "interrupted; " if stop.is_set() else ""
     print(f"uwbc record: {how}{rec.exchanges} exchanges ({rec.reports} reports) from {len(ports)} "
           f"port(s); lost {rec.lost} events; wrote {out} ({spool.rows} rows); session {sid} in "

@@ -13,6 +13,7 @@ import numpy as np
 
 from app.core.bias import LOSSES, fit_bias
 from app.core.defaults import default_bias
+from app.core.outputs import write_text
 from app.core.tables import Column, format_float, read_csv, write_csv
 from app.errors import InputError, QualityError
 
@@ -75,15 +76,8 @@ def run(args: argparse.Namespace) -> int:
                 "fix_shape": bool(args.fix_shape),
                 "rssi_range_dbm": [float(table["rssi_dbm"].min()), float(table["rssi_dbm"].max())]})
     out = Path(args.output)
-    if not out.parent.exists():
-        raise InputError(f"{out}: folder {out.parent} does not exist")
-    tmp = out.with_name(f".{out.name}.tmp")
-    try:
-        tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, out)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"{out}: cannot write ({exc.strerror})") from None
+    write_text(out, json.dumps(doc, indent=2, allow_nan=False) + "\n", inputs=[args.input],
+               what="coefficients output")
     if args.residuals:
         model = error - fit.residuals_m
         write_csv(args.residuals, ["rssi_dbm", "error_m", "bias_m", "residual_m"],

@@ -11,6 +11,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from app.core.outputs import write_text
 from app.core.site import load_site
 
 log = logging.getLogger(__name__)
@@ -50,10 +51,8 @@ def run(args: argparse.Namespace) -> int:
         ports = sim.open()
         lines = [f"{dev} {path}" for dev, path in ports.items()]
         if args.ports_file:
-            pf = Path(args.ports_file)
-            tmp = pf.with_name(f".{pf.name}.tmp")
-            tmp.write_text("".join(line + "\n" for line in lines), encoding="utf-8")
-            os.replace(tmp, pf)
+            write_text(args.ports_file, "".join(line + "\n" for line in lines),
+                       inputs=[args.site], what="ports file")
         for line in lines:
             print(line)
         sys.stdout.flush()

@@ -18,6 +18,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from app.core.outputs import atomic_open, csv_row
 from app.core.textfiles import read_text
 from app.errors import InputError
 
@@ -215,27 +216,20 @@ def format_float(value: float, digits: int = 6) -> str:
 
 
 def write_csv(
-    path: str | os.PathLike[str], header: Sequence[str], rows: Iterable[Sequence[object]]
+    path: str | os.PathLike[str], header: Sequence[str], rows: Iterable[Sequence[object]],
+    *, inputs: Iterable[object] = (),
 ) -> int:
-    """Write rows under a header atomically (temporary file, then rename); returns row count.
+    """Write rows under a header atomically (:mod:`app.core.outputs`); returns row count.
 
     Cells are written with ``str`` unless already strings; use :func:`format_float` for
-    controlled precision.
+    controlled precision. Formula-like text cells are neutralised (:func:`csv_cell`); an
+    output that is one of ``inputs`` is refused.
     """
-    p = Path(path)
-    if p.parent and not p.parent.exists():
-        raise InputError(f"{p}: folder {p.parent} does not exist")
-    tmp = p.with_name(f".{p.name}.tmp")
     n = 0
-    try:
-        with tmp.open("w", newline="", encoding="utf-8") as fh:
-            w = csv.writer(fh, lineterminator="\n")
-            w.writerow(list(header))
-            for row in rows:
-                w.writerow(row)
-                n += 1
-        os.replace(tmp, p)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"{p}: cannot write ({exc.strerror})") from None
+    with atomic_open(path, "w", inputs=inputs, what="CSV output", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(csv_row(header))
+        for row in rows:
+            w.writerow(csv_row(row))
+            n += 1
     return n

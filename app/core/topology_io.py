@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core import geometry as geo
+from app.core.outputs import write_text
 from app.core.textfiles import read_json
 from app.core.topology import Outlier, TopologyResult
 from app.errors import InputError
@@ -92,17 +93,10 @@ def write_result(path: str | os.PathLike[str], res: TopologyResult) -> None:
     write_json(path, result_to_dict(res))
 
 
-def write_json(path: str | os.PathLike[str], doc: dict) -> None:
-    p = Path(path)
-    if p.parent and not p.parent.exists():
-        raise InputError(f"{p}: folder {p.parent} does not exist")
-    tmp = p.with_name(f".{p.name}.tmp")
-    try:
-        tmp.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
-        os.replace(tmp, p)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"{p}: cannot write ({exc.strerror})") from None
+def write_json(path: str | os.PathLike[str], doc: dict, *, inputs=()) -> None:
+    """Write a JSON document atomically (:func:`app.core.outputs.write_text`)."""
+    write_text(path, json.dumps(doc, indent=1, allow_nan=False) + "\n", inputs=inputs,
+               what="JSON output")
 
 
 def _num(v, where: str) -> float:

@@ -8,12 +8,12 @@ see), cells that see fewer than 3 anchors in neutral grey.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
-from PySide6.QtCore import QPointF, QRectF, Qt
+from PySide6.QtCore import QBuffer, QByteArray, QIODevice, QPointF, QRectF, Qt
 from PySide6.QtGui import QBrush, QColor, QFont, QGuiApplication, QImage, QPainter, QPen
 
+from app.core.outputs import check_output, write_bytes
 from app.errors import InputError
 
 # viridis at 9 points (perceptually uniform, readable for colour-blind users)
@@ -178,8 +178,13 @@ def render_png(path, grid, ellipses, relative: bool = False, width_px: int = 110
     p.drawText(QRectF(bx + bw + 6, gy - 2, 120, 36), Qt.AlignmentFlag.AlignLeft,
                "not covered\n(< 3 anchors)")
     p.end()
-    out = Path(path)
-    if out.parent and not out.parent.exists():
-        raise InputError(f"{out}: folder {out.parent} does not exist")
-    if not img.save(str(out), "PNG"):
-        raise InputError(f"{out}: cannot write the PNG file")
+    out = check_output(path, what="PNG image")
+    # Encoded in memory, then written by the atomic writer: a full disk keeps the old PNG.
+    data = QByteArray()
+    buf = QBuffer(data)
+    buf.open(QIODevice.OpenModeFlag.WriteOnly)
+    ok = img.save(buf, "PNG")
+    buf.close()
+    if not ok:
+        raise InputError(f"{out}: cannot encode the PNG image")
+    write_bytes(out, bytes(data), what="PNG image")

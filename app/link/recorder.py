@@ -398,40 +398,38 @@ def complete(row: dict) -> bool:
 
 
 class CsvSpool:
-    """Writes exchange rows as they are decided into ``OUT.partial``, renamed at the end.
+    """Writes exchange rows as they are decided into a temporary ``.OUT.XXXXXX.partial``.
 
-    Memory stays flat however long the recording; an interrupted recording still gets its
-    CSV (finish() is called on interrupt too), and a crash leaves the partial file.
+    The file is created by the atomic writer (:class:`app.core.outputs.AtomicFile`: O_EXCL
+    in the target's folder, never through a symlink) and renamed over ``OUT`` by
+    :meth:`finish`. Memory stays flat however long the recording; an interrupted recording
+    still gets its CSV (finish() is called on interrupt too), and a crash leaves the partial
+    file. ``inputs`` (the database, a ports file) are refused as ``OUT``.
     """
 
-    def __init__(self, path) -> None:
+    def __init__(self, path, inputs=()) -> None:
         import csv
-        from pathlib import Path
 
-        self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.partial")
-        self._fh = self.tmp.open("w", newline="", encoding="utf-8")
-        self._writer = csv.writer(self._fh, lineterminator="\n")
+        from app.core.outputs import AtomicFile
+
+        self._file = AtomicFile(path, inputs=inputs, what="exchanges CSV", suffix=".partial",
+                                newline="")
+        self.path = self._file.path
+        self.tmp = self._file.tmp
+        self._writer = csv.writer(self._file.fh, lineterminator="\n")
         self._writer.writerow(CSV_COLUMNS)
         self.rows = 0
 
     def __call__(self, row: dict) -> None:
-        self._writer.writerow(csv_cells(row))
+        from app.core.outputs import csv_row
+
+        self._writer.writerow(csv_row(csv_cells(row)))
         self.rows += 1
 
     def finish(self) -> None:
         """Flush, fsync and rename into place."""
-        import os
-
-        if self._fh.closed:
-            return
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self._fh.close()
-        os.replace(self.tmp, self.path)
+        self._file.commit()
 
     def discard(self) -> None:
         """Remove the partial file (nothing was recorded)."""
-        if not self._fh.closed:
-            self._fh.close()
-        self.tmp.unlink(missing_ok=True)
+        self._file.discard()

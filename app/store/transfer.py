@@ -19,6 +19,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
+from app.core.outputs import write_text
 from app.core.textfiles import read_json
 from app.errors import InputError
 from app.store.base import guarded
@@ -103,14 +104,8 @@ class TransferMixin:
         doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "exported_at": utc_now(),
                "source": self.path.name, "devices": devices_out}
         if path is not None:
-            target = Path(path)
-            tmp = target.with_name(f".{target.name}.tmp")
-            try:
-                tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-                os.replace(tmp, target)
-            except OSError as exc:
-                tmp.unlink(missing_ok=True)
-                raise InputError(f"{target}: cannot write ({exc.strerror})") from None
+            write_text(path, json.dumps(doc, indent=1) + "\n", inputs=[self.path],
+                       what="fleet export")
         return doc
 
     @guarded

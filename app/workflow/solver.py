@@ -21,6 +21,7 @@ import numpy as np
 from app.core import heatmap as hm
 from app.core.flow import ResultStatus
 from app.core.ranging_data import RangeData, Survey
+from app.core.outputs import lps_yaml, write_text
 from app.core.tables import format_float, write_csv
 from app.core.topology import SolveOptions, TopologyResult, solve_topology
 from app.core.topology_io import result_to_dict, write_json
@@ -133,8 +134,6 @@ def residuals(result: TopologyResult, data: RangeData) -> dict[tuple[str, str], 
 
 
 # --- files ----------------------------------------------------------------------------------
-_PLAIN = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]*$|^[0-9]+$")
-_YAML_WORDS = {"y", "yes", "n", "no", "true", "false", "on", "off", "null", "~"}
 
 
 def result_document(result: TopologyResult) -> dict:
@@ -170,27 +169,13 @@ def write_anchors_json(path: Path, result: TopologyResult) -> None:
     write_json(path, doc)
 
 
-def _yaml_key(d: str) -> str:
-    if _PLAIN.match(d) and d.lower() not in _YAML_WORDS:
-        return d
-    return '"' + d.replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
 def write_anchors_lps_yaml(path: Path, result: TopologyResult) -> None:
     """The Loco Positioning System mapping ``ID: {x: .., y: .., z: ..}``."""
     frame = "relative frame" if result.relative else "survey frame"
-    lines = [f"# anchor positions [m] from uwbc commission ({frame})"]
-    for k in _anchor_index(result):
-        x, y, z = result.positions_m[k]
-        lines.append(f"{_yaml_key(result.ids[k])}: {{x: {x:.4f}, y: {y:.4f}, z: {z:.4f}}}")
-    p = Path(path)
-    tmp = p.with_name(f".{p.name}.tmp")
-    try:
-        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-        tmp.replace(p)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"{p}: cannot write ({exc.strerror})") from None
+    idx = _anchor_index(result)
+    write_text(path, lps_yaml([result.ids[k] for k in idx], [result.positions_m[k] for k in idx],
+                              f"anchor positions [m] from uwbc commission ({frame})"),
+               what="LPS YAML output")
 
 
 def write_heatmap_csv(path: Path, m: Map) -> None:
