@@ -18,7 +18,8 @@ import numpy as np
 
 from app.core import geometry as geo
 from app.core.outputs import write_text
-from app.core.textfiles import read_json
+from app.core.result_schema import check_result_document
+from app.core.textfiles import parse_json, read_json
 from app.core.topology import Outlier, TopologyResult
 from app.errors import InputError
 
@@ -119,6 +120,7 @@ def _matrix(v, shape, where: str) -> np.ndarray:
 
 def result_from_dict(doc: dict, source: str = "<result>") -> TopologyResult:
     """Parse a result document; InputError names the file and the bad key."""
+    check_result_document(doc, source)  # the schema first: below, every value is usable
     if not isinstance(doc, dict):
         raise InputError(f"{source}: not a result file (expected a JSON object)")
     devs = doc.get("devices")
@@ -210,9 +212,5 @@ def result_to_json(res: TopologyResult) -> str:
 
 def result_from_json(text: str, source: str = "<result>") -> TopologyResult:
     """Parse result JSON text (see :func:`result_from_dict`)."""
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{source}: line {exc.lineno}, column {exc.colno}: not valid JSON "
-                         f"({exc.msg})") from None
+    doc = parse_json(text, source)
     return result_from_dict(doc, source=source)

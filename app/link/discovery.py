@@ -12,6 +12,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from app.core.ids import check_id
+from app.core.textfiles import read_text
 from app.errors import InputError
 from app.link.transport import is_url
 
@@ -59,13 +61,15 @@ def scan_ports(comports=None) -> list[Candidate]:
     return sorted(found, key=lambda c: c.path)
 
 
+def _shown(text: str) -> str:
+    r = repr(text)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
 def read_ports_file(path: str | os.PathLike[str]) -> list[Candidate]:
     """``ID PATH`` lines (blank lines and ``#`` comments allowed)."""
     p = Path(path)
-    try:
-        lines = p.read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read the ports file ({exc.strerror})") from None
+    lines = read_text(p, "ports file", max_bytes=1 << 20).splitlines()
     out = []
     for n, line in enumerate(lines, 1):
         text = line.strip()
@@ -73,8 +77,12 @@ def read_ports_file(path: str | os.PathLike[str]) -> list[Candidate]:
             continue
         parts = text.split(None, 1)
         if len(parts) != 2:
-            raise InputError(f"{p}: line {n}: expected 'ID PATH', got {text!r}")
-        out.append(Candidate(parts[1].strip(), f"ports file {p.name}", device_id=parts[0]))
+            raise InputError(f"{p}: line {n}: expected 'ID PATH', got {_shown(text)}")
+        check_id(parts[0], f"{p}: line {n}, column 1")
+        path_text = parts[1].strip()
+        if any(ord(c) < 0x20 or c == "\x7f" for c in path_text):
+            raise InputError(f"{p}: line {n}, column 2: {_shown(path_text)} is not a port path")
+        out.append(Candidate(path_text, f"ports file {p.name}", device_id=parts[0]))
     return out
 
 
