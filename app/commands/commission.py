@@ -41,6 +41,8 @@ def _stops(text: str) -> tuple[int, ...]:
         try:
             if "-" in part:
                 lo, hi = (int(v) for v in part.split("-", 1))
+                if hi < lo or hi - lo > 10_000:
+                    raise argparse.ArgumentTypeError(f"'{text}': {part} is not a range of stops")
                 out += list(range(lo, hi + 1))
             else:
                 out.append(int(part))

@@ -9,6 +9,7 @@ import shutil
 import signal
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 from app.core.outputs import write_text
@@ -32,7 +33,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=1.0,
                    help="simulated seconds per real second (default 1)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S real seconds")
+    # Set by the process that owns this simulator (app.workflow.simsite): stop when the pipe
+    # closes, i.e. when the owner ends in any way, and then remove the owner's folder.
+    p.add_argument("--parent-pipe", type=int, metavar="FD", help=argparse.SUPPRESS)
+    p.add_argument("--owned-dir", metavar="DIR", help=argparse.SUPPRESS)
     p.set_defaults(func=run)
+
+
+def _watch_parent(fd: int, sim, orphaned: threading.Event) -> None:
+    """Stop ``sim`` when the pipe ``fd`` reaches end-of-file (its owner has ended)."""
+
+    def watch() -> None:
+        while True:
+            try:
+                if not os.read(fd, 64):
+                    break
+            except InterruptedError:
+                continue
+            except OSError:
+                break
+        log.info("the owning process has ended: stopping the simulator")
+        orphaned.set()
+        sim.stop()
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,6 +71,10 @@ def run(args: argparse.Namespace) -> int:
     control = Path(args.control) if args.control else port_dir / "control.sock"
     sim = Simulator(site, port_dir, speed=args.speed, control_path=control)
     previous = {s: signal.signal(s, lambda *_: sim.stop()) for s in (signal.SIGINT, signal.SIGTERM)}
+    orphaned = threading.Event()
+    parent_pid = os.getppid()
+    if args.parent_pipe is not None:
+        _watch_parent(args.parent_pipe, sim, orphaned)
     try:
         ports = sim.open()
         lines = [f"{dev} {path}" for dev, path in ports.items()]
@@ -65,4 +93,6 @@ def run(args: argparse.Namespace) -> int:
         sim.close()
         if own_dir:
             shutil.rmtree(port_dir, ignore_errors=True)
+        if args.owned_dir and (orphaned.is_set() or os.getppid() != parent_pid):
+            shutil.rmtree(args.owned_dir, ignore_errors=True)  # the owner cannot any more
     return 0

@@ -225,6 +225,10 @@ def _nice_step(extent_m: float, cells: int = 200) -> float:
     return min(steps, key=lambda v: abs(math.log(v / raw)))
 
 
+#: Most cells one map may have (2000 x 2000; the default is about 200 along the longer side).
+MAX_CELLS = 4_000_000
+
+
 def default_bounds(anchors_m: np.ndarray) -> tuple[float, float, float, float]:
     """The anchors' xy bounding box grown by 5 % of its size on every side (at least 0.5 m)."""
     a = np.asarray(anchors_m)
@@ -254,7 +258,7 @@ def grid(anchors_m: np.ndarray, anchor_cov_m2: np.ndarray, sigma_uwb_m: float,
         raise InputError(f"step must be a positive distance in metres, not {step_m}")
     nx = int(math.floor((x1 - x0) / step + 1e-9)) + 1
     ny = int(math.floor((y1 - y0) / step + 1e-9)) + 1
-    if nx * ny > 25_000_000:
+    if nx * ny > MAX_CELLS:
         raise InputError(f"a {nx} x {ny} grid is too large; use a larger step")
     xs = x0 + step * np.arange(nx)
     ys = y0 + step * np.arange(ny)

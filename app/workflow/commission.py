@@ -25,6 +25,7 @@ from app.workflow import devicecal as dc
 from app.workflow import exports, solver
 from app.workflow import ranges as rg
 from app.workflow.collect import Collector
+from app.workflow.options import check_options
 from app.workflow.simsite import SimulatedSite
 from app.workflow.station import Station, identify, remember_devices, statuses
 from app.workflow.survey import check_file
@@ -314,6 +315,7 @@ def check_inputs(site_path, survey_path, out_dir, options: CommissionOptions | N
     if not any(d.role == "tag" for d in site.devices) or not site.tag_path:
         raise InputError(f"{site.source}: the site has no tag with a tag path; topology "
                          "discovery needs a tag carried to several stops")
+    check_options(site, opts)  # every option, before a device is touched
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)

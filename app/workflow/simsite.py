@@ -11,6 +11,7 @@ stack.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -18,6 +19,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -31,6 +33,83 @@ log = logging.getLogger(__name__)
 
 #: Seconds to wait for the simulator to announce its ports.
 START_TIMEOUT_S = 30.0
+
+
+#: Prefix of the simulator's private folders in the temporary directory.
+FOLDER_PREFIX = "uwbc-site-"
+#: File in such a folder with the owner's and the simulator's process ids.
+OWNER_FILE = "owner.pid"
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent_preexec():
+    """A preexec_fn asking Linux to SIGTERM the child when its parent dies (None elsewhere).
+
+    Only from the main thread: the kernel ties the signal to the thread that forked, and a
+    worker thread that ends would otherwise stop the simulator with it (the pipe still does).
+    """
+    if not sys.platform.startswith("linux") or threading.current_thread() is not threading.main_thread():
+        return None
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        prctl = libc.prctl
+    except (OSError, AttributeError):
+        return None
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+
+    return preexec
+
+
+def _alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_stale_folders(tmp_dir: str | Path | None = None) -> list[Path]:
+    """Remove simulator folders whose owner process is gone (killed before its clean-up).
+
+    A simulator still running in such a folder (from a version without the lifeline) is
+    stopped first, recognised by its command line naming the folder. Returns the folders
+    removed.
+    """
+    removed = []
+    base = Path(tmp_dir or tempfile.gettempdir())
+    for folder in base.glob(FOLDER_PREFIX + "*"):
+        try:
+            if not folder.is_dir() or folder.is_symlink() or folder.stat().st_uid != os.getuid():
+                continue
+            owner_text = (folder / OWNER_FILE).read_text(encoding="ascii").split()
+            owner, child = int(owner_text[0]), int(owner_text[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        if _alive(owner):
+            continue
+        if _alive(child) and _cmdline_names(child, folder):
+            with contextlib.suppress(OSError):
+                os.kill(child, signal.SIGTERM)
+        shutil.rmtree(folder, ignore_errors=True)
+        removed.append(folder)
+        log.info("removed the stale simulator folder %s", folder)
+    return removed
+
+
+def _cmdline_names(pid: int, folder: Path) -> bool:
+    try:
+        args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return os.fsencode(str(folder)) in args
 
 
 class SimulatedSite:
@@ -54,21 +133,44 @@ class SimulatedSite:
         self.speed = float(speed)
         self._dir: Path | None = None
         self._proc: subprocess.Popen | None = None
+        self._lifeline: int | None = None
         self.control: SimControl | None = None
         self.ports: dict[str, str] = {}
 
     def start(self) -> dict[str, str]:
-        """Start the simulator; returns {device id: port path} of the USB devices."""
-        self._dir = Path(tempfile.mkdtemp(prefix="uwbc-site-"))
+        """Start the simulator; returns {device id: port path} of the USB devices.
+
+        The child dies with this process however it ends (kill -9 and SIGHUP included): it
+        watches the read end of a pipe whose only write end is held here, and on Linux it
+        also gets SIGTERM from the kernel when its parent dies (PR_SET_PDEATHSIG). Folders
+        left by a process that was killed before it could clean up are removed first.
+        """
+        clean_stale_folders()
+        self._dir = Path(tempfile.mkdtemp(prefix=FOLDER_PREFIX))
         ports_file = self._dir / "ports.txt"
         sock = self._dir / "control.sock"
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(
             [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
+        (self._dir / OWNER_FILE).write_text(f"{os.getpid()} 0\n", encoding="ascii")
+        life_r, life_w = os.pipe()  # both ends non-inheritable; only life_r is passed on
+        self._lifeline = life_w
         cmd = [sys.executable, "-m", "app", "simulate", str(self.site_path), "--port-dir",
                str(self._dir / "ports"), "--control", str(sock), "--ports-file", str(ports_file),
-               "--speed", f"{self.speed:g}"]
-        self._proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.PIPE, env=env, start_new_session=True)
+               "--speed", f"{self.speed:g}", "--parent-pipe", str(life_r),
+               "--owned-dir", str(self._dir)]
+        try:
+            self._proc = subprocess.Popen(
+                cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                env=env, start_new_session=True, pass_fds=(life_r,),
+                preexec_fn=_die_with_parent_preexec())
+        except BaseException:
+            os.close(life_w)
+            self._lifeline = None
+            shutil.rmtree(self._dir, ignore_errors=True)
+            raise
+        finally:
+            os.close(life_r)
+        (self._dir / OWNER_FILE).write_text(f"{os.getpid()} {self._proc.pid}\n", encoding="ascii")
         deadline = time.monotonic() + START_TIMEOUT_S
         while not (ports_file.exists() and sock.exists()):
             if self._proc.poll() is not None:
@@ -97,6 +199,9 @@ class SimulatedSite:
     def close(self) -> None:
         """Stop the simulator (SIGTERM, then SIGKILL) and remove its folder; safe twice."""
         proc, self._proc = self._proc, None
+        life, self._lifeline = getattr(self, "_lifeline", None), None
+        if life is not None:
+            os.close(life)  # the child sees end-of-file and stops by itself
         if proc is not None:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
