@@ -10,7 +10,10 @@ import numpy as np
 
 from app.core.constants import DEFAULT_ANTENNA_DELAY_TICKS, SPEED_OF_LIGHT_AIR_M_S
 from app.core.defaults import BiasCoefficients, default_bias
-from app.core.hwdelay import ANTENNA_DELAY_SPLITS, antenna_delay_ticks, estimate_delays
+from app.core.checks import MAX_RSSI_DBM, MIN_RSSI_DBM
+from app.core.hwdelay import (ANTENNA_DELAY_SPLITS, antenna_delay_ticks, check_pair_row,
+                              check_register, estimate_delays)
+from app.core.ids import check_id
 from app.core.power import check_linear_regime
 from app.core.tables import Column, format_float, read_csv, write_csv
 from app.core.textfiles import read_json
@@ -142,11 +145,14 @@ def run(args: argparse.Namespace) -> int:
             i = int(np.argmax(bad))
             raise InputError(f"{table.where(i, name)}: {table.raw_column(name)[i]!r} is not a "
                              f"{'positive ' if name == 'true_m' else ''}finite distance in metres")
+    for i in range(len(table)):
+        if not meas[i] > 0:
+            raise InputError(f"{table.where(i, 'measured_m')}: {table.raw_column('measured_m')[i]!r} "
+                             "is not a positive distance in metres")
+        check_pair_row(float(meas[i]), float(true[i]), table.where(i, "measured_m"))
     for name in ("a", "b"):
-        empty = np.array([not s for s in table[name]])
-        if empty.any():
-            i = int(np.argmax(empty))
-            raise InputError(f"{table.where(i, name)}: empty device id")
+        for i, v in enumerate(table[name]):
+            check_id(v, table.where(i, name))
     same = a == b
     if same.any():
         i = int(np.argmax(same))
@@ -154,9 +160,11 @@ def run(args: argparse.Namespace) -> int:
     rssi = table["rssi_dbm"] if "rssi_dbm" in table and not args.no_bias_shape else None
     shape = None
     if rssi is not None:
-        if not np.all(np.isfinite(rssi)):
-            i = int(np.argmax(~np.isfinite(rssi)))
-            raise InputError(f"{table.where(i, 'rssi_dbm')}: not a finite level in dBm")
+        bad = ~(np.isfinite(rssi) & (rssi >= MIN_RSSI_DBM) & (rssi <= MAX_RSSI_DBM))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"{table.where(i, 'rssi_dbm')}: {table.raw_column('rssi_dbm')[i]!r} is "
+                             f"not an RX level in {MIN_RSSI_DBM:g} ... {MAX_RSSI_DBM:g} dBm")
         shape = load_shape(args.bias_coeffs) if args.bias_coeffs else default_bias(args.channel, args.prf)
         log.info("removing the bias shape a1=%.4f a2=%.4f a3=%.2f before estimating the delays",
                  shape.a1, shape.a2, shape.a3)
@@ -185,18 +193,26 @@ def run(args: argparse.Namespace) -> int:
             problems.append(text)
     ticks = antenna_delay_ticks([d.delay_ns for d in result.delays], args.antenna_delay_base,
                                 args.antenna_delay_split)
+    try:
+        check_register(ticks, [d.device for d in result.delays])
+    except InputError as exc:
+        raise InputError(f"{args.input}: {exc}") from None
+    dropped = [w for w in result.warnings if w.startswith("row ")]
+    if dropped:
+        problems.append(f"{len(dropped)} row(s) left out: " + "; ".join(dropped[:5]))
     rows = [[d.device, _num(d.delay_ns, 4), _num(d.std_ns, 4),
              "" if not math.isfinite(t) else str(int(t)), str(d.n_partners),
              "yes" if d.reference else ""] for d, t in zip(result.delays, ticks)]
     write_csv(args.output, ["device", "delay_ns", "std_ns", "antenna_delay_ticks", "n_partners",
-                            "reference"], rows)
+                            "reference"], rows, inputs=[args.input, args.bias_coeffs])
     if args.residuals:
         write_csv(args.residuals, ["a", "b", "true_m", "measured_m", "n", "scatter_m", "residual_m",
                                    "normalised", "expected_true_m", "flagged"],
                   [[p.a, p.b, _num(p.true_m, 4), _num(p.measured_m, 4), str(p.n),
                     _num(p.scatter_m, 4), _num(p.residual_m, 4),
                     _num(p.normalised, 2), _num(p.expected_true_m, 4),
-                    "yes" if p.flagged else ""] for p in result.pairs])
+                    "yes" if p.flagged else ""] for p in result.pairs],
+                  inputs=[args.input, args.bias_coeffs, args.output])
     log.info("%s: %s", args.input, result.message)
     if args.strict and problems:
         raise QualityError("; ".join(problems))

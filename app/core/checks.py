@@ -16,6 +16,9 @@ from app.errors import InputError
 
 #: Largest coordinate or distance any input may hold [m]: sites are buildings, not planets.
 MAX_DISTANCE_M = 1e5
+#: Plausible RX levels [dBm]: the DW1000 reports about -120 ... -10 dBm; margin both ways.
+MIN_RSSI_DBM = -150.0
+MAX_RSSI_DBM = 10.0
 
 
 def shown(value: Any, limit: int = 40) -> str:

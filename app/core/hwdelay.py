@@ -14,6 +14,7 @@ leaves a common value undetermined: +x on one side and -x on the other fit equal
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
@@ -28,6 +29,17 @@ from app.errors import CalibrationError, InputError
 log = logging.getLogger(__name__)
 
 ANTENNA_DELAY_SPLITS = ("both", "total")
+#: Largest |measured - true| a pair row may have [m]: a delay of +-33 ns, ten times any
+#: DW1000 board's; beyond it the row is a typing or unit error, refused.
+MAX_RANGE_ERROR_M = 10.0
+#: Longest laser distance of a pair [m] (DW1000 ranges reach a few hundred metres).
+MAX_PAIR_DISTANCE_M = 1000.0
+#: A row farther than this many robust sigmas (1.4826 MAD) from its pair's median ...
+ROW_OUTLIER_SIGMA = 6.0
+#: ... and farther than this [m] is left out of its pair and named (needs >= 3 rows).
+ROW_OUTLIER_FLOOR_M = 0.25
+#: The antenna-delay register is 16 bits.
+MAX_ANTENNA_DELAY_TICKS = 0xFFFF
 
 
 @dataclass(frozen=True)
@@ -101,8 +113,21 @@ def antenna_delay_ticks(delay_ns, base_ticks: float = DEFAULT_ANTENNA_DELAY_TICK
     """
     if split not in ANTENNA_DELAY_SPLITS:
         raise InputError(f"antenna delay split must be 'both' or 'total', not {split!r}")
+    if not (math.isfinite(base_ticks) and 0 <= base_ticks <= MAX_ANTENNA_DELAY_TICKS):
+        raise InputError(f"antenna delay base {base_ticks:g}: the register holds 0 ... "
+                         f"{MAX_ANTENNA_DELAY_TICKS}")
     x_ticks = np.asarray(delay_ns, dtype=float) * 1e-9 / TICK_S
     return np.round(base_ticks + (x_ticks / 2.0 if split == "both" else x_ticks))
+
+
+def check_register(ticks, devices: Sequence[str]) -> None:
+    """InputError naming the first device whose register value is outside 0 ... 65535."""
+    t = np.asarray(ticks, dtype=float)
+    bad = np.isfinite(t) & ((t < 0) | (t > MAX_ANTENNA_DELAY_TICKS))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"device {devices[i]}: antenna delay {t[i]:.6g} ticks is outside the "
+                         f"16-bit register (0 ... {MAX_ANTENNA_DELAY_TICKS}); the pairs are wrong")
 
 
 def _components(devices: Sequence[str], edges: Sequence[tuple[str, str]]):
@@ -145,6 +170,28 @@ def _describe(members: list[str], colour: dict) -> str:
         return f"{', '.join(side0)} (no pair)"
     return (f"{', '.join(side0)} | {', '.join(side1)}: every pair joins the two sides, so a "
             "delay added to one side and taken from the other fits equally well")
+
+
+def check_pair_row(measured_m: float, true_m: float, where: str) -> None:
+    """InputError unless a pair row is physically possible (see :data:`MAX_RANGE_ERROR_M`)."""
+    if not 0 < true_m <= MAX_PAIR_DISTANCE_M:
+        raise InputError(f"{where}: true_m {true_m:g} is outside 0 ... {MAX_PAIR_DISTANCE_M:g} m")
+    if not abs(measured_m - true_m) <= MAX_RANGE_ERROR_M:
+        raise InputError(f"{where}: measured_m {measured_m:.6g} is {measured_m - true_m:+.4g} m "
+                         f"from true_m {true_m:g}, beyond the +-{MAX_RANGE_ERROR_M:g} m any "
+                         "hardware delay explains (a typing or unit error?)")
+
+
+def _split_row_outliers(rows: list[int], y: np.ndarray) -> tuple[list[int], list[int]]:
+    """(kept, dropped) rows of one pair: a row far from the pair's median is dropped."""
+    if len(rows) < 3:
+        return rows, []
+    v = y[rows]
+    med = float(np.median(v))
+    mad = 1.4826 * float(np.median(np.abs(v - med)))
+    limit = max(ROW_OUTLIER_SIGMA * mad, ROW_OUTLIER_FLOOR_M)
+    keep = np.abs(v - med) <= limit
+    return [r for r, k in zip(rows, keep) if k], [r for r, k in zip(rows, keep) if not k]
 
 
 def _group(a, b, true_m) -> dict[tuple, list[int]]:
@@ -204,8 +251,9 @@ def estimate_delays(
     for i in range(n):
         if ids_a[i] == ids_b[i]:
             raise InputError(f"row {i + 1}: device {ids_a[i]} paired with itself")
-        if not (np.isfinite(meas[i]) and np.isfinite(true[i]) and true[i] > 0):
-            raise InputError(f"row {i + 1}: measured and true distances must be finite, true > 0")
+        if not (np.isfinite(meas[i]) and np.isfinite(true[i]) and true[i] > 0 and meas[i] > 0):
+            raise InputError(f"row {i + 1}: measured and true distances must be finite and > 0")
+        check_pair_row(meas[i], true[i], f"row {i + 1}")
     refs = {str(k): float(v) for k, v in (references or {}).items()}
     devices = list(dict.fromkeys(ids_a + ids_b))
     for r in refs:
@@ -223,6 +271,13 @@ def estimate_delays(
     groups = _group(ids_a, ids_b, true)
     keys = list(groups)
     warnings: list[str] = []
+    for k in keys:
+        kept, dropped = _split_row_outliers(groups[k], y)
+        groups[k] = kept
+        for i in dropped:
+            warnings.append(f"row {i + 1}: {k[0]}-{k[1]} at {k[2]:g} m measured {meas[i]:.4g} m, "
+                            f"{y[i] - float(np.median(y[kept])):+.3g} m from the pair's other "
+                            "rows; left out of the fit")
     comps = _components(devices, [(k[0], k[1]) for k in keys])
     if len(comps) > 1:
         text = "; ".join("{" + ", ".join(m) + "}" for m, _, _ in comps)

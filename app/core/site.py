@@ -9,7 +9,6 @@ is added, removed or given explicit values.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import zlib
@@ -19,7 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from app.core.checks import shown
 from app.core.constants import CHANNELS, DATA_RATES_KBPS, PREAMBLES, PRFS_MHZ
+from app.core.ids import check_id
 from app.core.textfiles import read_json
 from app.errors import InputError
 
@@ -27,6 +28,8 @@ ROLES = ("anchor", "tag", "listener")
 
 #: Longest device id: devices store it as their label (16 bytes on the wire).
 MAX_ID_LENGTH = 16
+#: Longest site name (it is stored and shown as the site's title).
+MAX_NAME_CHARS = 100
 #: Omitted clock offsets are drawn uniformly in +-CLOCK_PPM_SPREAD [ppm].
 CLOCK_PPM_SPREAD = 5.0
 #: Omitted hardware delays are drawn uniformly in +-HW_DELAY_SPREAD_NS [ns].
@@ -137,7 +140,7 @@ class Site:
 
 def _num(value: Any, where: str, *, lo: float | None = None, hi: float | None = None) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(f"{where}: expected a number, got {json.dumps(value)}")
+        raise InputError(f"{where}: expected a number, got {shown(value)}")
     v = float(value)
     if (lo is not None and v < lo) or (hi is not None and v > hi):
         raise InputError(f"{where}: {v:g} is outside {lo:g} ... {hi:g}")
@@ -145,14 +148,16 @@ def _num(value: Any, where: str, *, lo: float | None = None, hi: float | None = 
 
 
 def _int(value: Any, where: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
-        raise InputError(f"{where}: expected an integer, got {json.dumps(value)}")
+    if (isinstance(value, bool) or not isinstance(value, (int, float))
+            or (isinstance(value, float) and not math.isfinite(value)) or value != int(value)
+            or abs(value) >= 2**63):
+        raise InputError(f"{where}: expected an integer, got {shown(value)}")
     return int(value)
 
 
 def _point(value: Any, where: str) -> tuple[float, float, float]:
     if not isinstance(value, (list, tuple)) or len(value) != 3:
-        raise InputError(f"{where}: expected [x, y, z] in metres, got {json.dumps(value)}")
+        raise InputError(f"{where}: expected [x, y, z] in metres, got {shown(value)}")
     x, y, z = (_num(v, f"{where}[{i}]", lo=-1e5, hi=1e5) for i, v in enumerate(value))
     return (x, y, z)
 
@@ -160,7 +165,7 @@ def _point(value: Any, where: str) -> tuple[float, float, float]:
 def _ascii(value: Any, where: str, size: int) -> str:
     if not isinstance(value, str) or len(value) > size or any(not (0x20 <= ord(c) <= 0x7E) for c in value):
         raise InputError(f"{where}: expected printable ASCII text of at most {size} characters, "
-                         f"got {json.dumps(value)}")
+                         f"got {shown(value)}")
     return value
 
 
@@ -172,13 +177,7 @@ def _parse_device(raw: Any, i: int, seed: int, src: str) -> DeviceSpec:
     where = f"{src}: devices[{i}]"
     if not isinstance(raw, dict):
         raise InputError(f"{where}: expected an object with id, role and position")
-    dev_id = raw.get("id")
-    if not isinstance(dev_id, str) or not dev_id.strip() or len(dev_id) > MAX_ID_LENGTH:
-        raise InputError(f"{where}.id: expected a name of 1 to {MAX_ID_LENGTH} characters, "
-                         f"got {json.dumps(dev_id)}")
-    if any(not (0x21 <= ord(c) <= 0x7E) or c in ",\"'" for c in dev_id):
-        raise InputError(f"{where}.id: '{dev_id}' may hold only printable ASCII without spaces, "
-                         "commas or quotes (devices store it as their label)")
+    dev_id = check_id(raw.get("id"), f"{where}.id", MAX_ID_LENGTH)  # a name, never a path
     where = f"{src}: device {dev_id}"
     role = raw.get("role", "anchor")
     if role not in ROLES:
@@ -188,7 +187,7 @@ def _parse_device(raw: Any, i: int, seed: int, src: str) -> DeviceSpec:
     pos = _point(raw["position"], f"{where}.position")
     usb = raw.get("usb", True)
     if not isinstance(usb, bool):
-        raise InputError(f"{where}.usb: expected true or false, got {json.dumps(usb)}")
+        raise InputError(f"{where}.usb: expected true or false, got {shown(usb)}")
     # Draw every property in a fixed order so given values never shift the drawn ones.
     rng = _device_rng(seed, dev_id)
     drawn_ppm = float(rng.uniform(-CLOCK_PPM_SPREAD, CLOCK_PPM_SPREAD))
@@ -202,7 +201,7 @@ def _parse_device(raw: Any, i: int, seed: int, src: str) -> DeviceSpec:
              if "hw_delay_ns" in raw else drawn_delay)
     eui = raw.get("eui64", f"DECA{eui_low:012X}")
     if not isinstance(eui, str) or len(eui) != 16 or any(c not in "0123456789ABCDEFabcdef" for c in eui):
-        raise InputError(f"{where}.eui64: expected 16 hex digits, got {json.dumps(eui)}")
+        raise InputError(f"{where}.eui64: expected 16 hex digits, got {shown(eui)}")
     eui = eui.upper()
     return DeviceSpec(
         id=dev_id, role=role, position_m=pos, usb=usb, clock_ppm=ppm, hw_delay_ns=delay,
@@ -264,12 +263,16 @@ def parse_site(doc: Any, source: str = "<site>") -> Site:
             raise InputError(f"{where}: expected {{\"from\": .., \"to\": .., \"extra_m\": ..}}")
         a, b = link.get("from"), link.get("to")
         for key, v in (("from", a), ("to", b)):
-            if v not in seen:
-                raise InputError(f"{where}.{key}: no device {json.dumps(v)} in the site")
+            if not isinstance(v, str) or v not in seen:
+                raise InputError(f"{where}.{key}: no device {shown(v)} in the site")
         if a == b:
             raise InputError(f"{where}: a link needs two different devices, not {a} twice")
         nlos.append(NlosLink(a, b, _num(link.get("extra_m"), f"{where}.extra_m", lo=0.0, hi=100.0)))
     name = doc.get("name", Path(source).stem)
+    if not isinstance(name, str) or not 0 < len(name) <= MAX_NAME_CHARS or any(
+            ord(c) < 0x20 or 0x7F <= ord(c) < 0xA0 or c in "\u2028\u2029" for c in name):
+        raise InputError(f"{source}: name: expected one line of 1 to {MAX_NAME_CHARS} "
+                         f"characters, got {shown(name)}")
     return Site(name=str(name), seed=seed, uwb=uwb, range_noise_m=noise, devices=devices,
                 tag_path=tag_path, nlos=tuple(nlos), source=source)
 

@@ -50,8 +50,8 @@ def test_omitted_properties_are_drawn_realistically_and_stably():
     (lambda d: d["uwb"].update(prf_mhz=32), "prf_mhz"),
     (lambda d: d.update(devices=[]), "devices"),
     (lambda d: d.update(range_noise_m=-1), "range_noise_m"),
-    (lambda d: d["devices"][0].update(id="A 1"), "printable ASCII"),
-    (lambda d: d["devices"][0].update(id="X" * 17), "1 to 16"),
+    (lambda d: d["devices"][0].update(id="A 1"), "not a device id"),
+    (lambda d: d["devices"][0].update(id="X" * 17), "at most 16 characters"),
     (lambda d: d["devices"][0].update(board="Planche\u00e9"), "board"),
 ])
 def test_bad_sites_are_input_errors_naming_the_key(change, message, tmp_path):
