@@ -10,7 +10,9 @@ import numpy as np
 from app.core.ranging_data import DEFAULT_TAGS_GLOB, read_ranges, read_survey
 from app.core.topology import SolveOptions, solve_topology
 from app.core.topology_io import write_result
-from app.errors import QualityError
+from app.core.outputs import check_output
+from app.errors import InputError, QualityError
+from app.workflow.survey import check_file
 
 
 def positive_m(text: str) -> float:
@@ -62,11 +64,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     data = read_ranges(args.ranges, tags=args.tags)
-    survey = read_survey(args.survey) if args.survey else None
+    survey = None
+    if args.survey:
+        # The one survey check of every command (units, plausible coordinates), as commission.
+        anchors = [d for d, t in zip(data.device_ids, data.is_tag) if not t]
+        check = check_file(args.survey, anchors)
+        if check.problems:
+            raise InputError(f"{args.survey}: {check.problems[0].text()}")
+        survey = read_survey(args.survey)
+    check_output(args.output, [args.ranges, args.survey], "result JSON")
     opts = SolveOptions(sigma_uwb_m=args.sigma_uwb, sigma_ga_m=args.sigma_ga,
                         range_offset=args.range_offset, reject_sigma=args.reject_sigma)
     res = solve_topology(data, survey, opts)
-    write_result(args.output, res)
+    write_result(args.output, res, inputs=[args.ranges, args.survey])
     _print_summary(res, args.output)
     if args.max_sigma3 is not None:
         worst = []

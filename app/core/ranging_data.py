@@ -14,6 +14,8 @@ from typing import Sequence
 
 import numpy as np
 
+from app.core.checks import MAX_DISTANCE_M, MAX_RSSI_DBM, MIN_RSSI_DBM
+from app.core.ids import check_id, is_valid_id
 from app.core.tables import Column, Table, parse_csv, read_csv
 from app.errors import InputError
 
@@ -34,6 +36,8 @@ SURVEY_COLUMNS = (
 )
 
 DEFAULT_TAGS_GLOB = "T*"
+#: Largest standard deviation a range or survey row may state [m].
+MAX_STD_M = 100.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,6 +128,11 @@ class RangeData:
         empty = [i for i, d in enumerate(self.device_ids) if d == ""]
         if empty:
             raise InputError(f"{self.source}: a device id is empty")
+        for k, d in enumerate(self.device_ids):
+            if not is_valid_id(d):
+                i = int(np.flatnonzero((self.from_index == k) | (self.to_index == k))[0])
+                col = "from" if self.from_index[i] == k else "to"
+                check_id(d, f"{self.where(i)}, column '{col}'")
         same = np.flatnonzero(self.from_index == self.to_index)
         if same.size:
             i = int(same[0])
@@ -134,17 +143,24 @@ class RangeData:
             i = int(bad[0])
             raise InputError(f"{self.where(i)}, column 'range_m': {self.range_m[i]} is not a "
                              "finite range")
-        bad = np.flatnonzero(self.range_m <= 0)
+        bad = np.flatnonzero((self.range_m <= 0) | (self.range_m > MAX_DISTANCE_M))
         if bad.size:
             i = int(bad[0])
             raise InputError(f"{self.where(i)}, column 'range_m': {self.range_m[i]:g} m is not a "
-                             "possible range (must be positive)")
+                             f"possible range (must be positive, at most {MAX_DISTANCE_M:g} m)")
         given = ~np.isnan(self.std_m)
-        bad = np.flatnonzero(given & ~(np.isfinite(self.std_m) & (self.std_m > 0)))
+        bad = np.flatnonzero(given & ~(np.isfinite(self.std_m) & (self.std_m > 0)
+                                       & (self.std_m <= MAX_STD_M)))
         if bad.size:
             i = int(bad[0])
             raise InputError(f"{self.where(i)}, column 'std_m': {self.std_m[i]:g} is not a "
-                             "positive standard deviation")
+                             f"positive standard deviation of at most {MAX_STD_M:g} m")
+        given = ~np.isnan(self.rssi_dbm)
+        bad = np.flatnonzero(given & ~((self.rssi_dbm >= MIN_RSSI_DBM) & (self.rssi_dbm <= MAX_RSSI_DBM)))
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(f"{self.where(i)}, column 'rssi_dbm': {self.rssi_dbm[i]:g} is not an "
+                             f"RX level in {MIN_RSSI_DBM:g} ... {MAX_RSSI_DBM:g} dBm")
         if self.is_tag.all():
             raise InputError(f"{self.source}: every device matches the tags pattern; "
                              "there are no anchors (see --tags)")
@@ -238,6 +254,7 @@ class Survey:
         for i, d in enumerate(self.ids):
             if d == "":
                 raise InputError(f"{self.where(i)}, column 'id': empty device id")
+            check_id(d, f"{self.where(i)}, column 'id'")
             if d in seen:
                 raise InputError(f"{self.where(i)}, column 'id': {d!r} is surveyed twice "
                                  f"(also {self.where(seen[d])})")
@@ -251,9 +268,9 @@ class Survey:
                     raise InputError(f"{self.where(i)}, column '{name}': {row[c]:g} is not a "
                                      "possible coordinate")
             s = self.std_m[i]
-            if not math.isnan(s) and not (math.isfinite(s) and s > 0):
+            if not math.isnan(s) and not (math.isfinite(s) and 0 < s <= MAX_STD_M):
                 raise InputError(f"{self.where(i)}, column 'std_m': {s:g} is not a positive "
-                                 "standard deviation")
+                                 f"standard deviation of at most {MAX_STD_M:g} m")
 
 
 def read_survey(path: str) -> Survey:

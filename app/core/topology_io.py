@@ -89,9 +89,9 @@ def result_to_dict(res: TopologyResult) -> dict:
     return _clean(doc)
 
 
-def write_result(path: str | os.PathLike[str], res: TopologyResult) -> None:
-    """Write the result JSON atomically (temporary file, then rename)."""
-    write_json(path, result_to_dict(res))
+def write_result(path: str | os.PathLike[str], res: TopologyResult, *, inputs=()) -> None:
+    """Write the result JSON atomically (temporary file, then rename); never onto ``inputs``."""
+    write_json(path, result_to_dict(res), inputs=inputs)
 
 
 def write_json(path: str | os.PathLike[str], doc: dict, *, inputs=()) -> None:
