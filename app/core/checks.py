@@ -23,6 +23,9 @@ MAX_RSSI_DBM = 10.0
 
 def shown(value: Any, limit: int = 40) -> str:
     """``value`` as short, single-line JSON-like text for a message."""
+    if isinstance(value, float):
+        text = repr(value)
+        return text if len(text) <= limit else f"{value:.6g}"
     try:
         text = json.dumps(value, ensure_ascii=True, allow_nan=True)
     except (TypeError, ValueError):

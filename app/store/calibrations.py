@@ -34,6 +34,11 @@ MAX_CLOCK_PPM = 100.0      # crystals are specified to +-20 ppm
 MAX_A4_M = 10.0
 
 
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def finite(value: Any, what: str, *, low: float = -math.inf, high: float = math.inf,
            optional: bool = False) -> float | None:
     """A finite float within [low, high], or InputError naming ``what``."""
@@ -41,12 +46,14 @@ def finite(value: Any, what: str, *, low: float = -math.inf, high: float = math.
         if optional:
             return None
         raise InputError(f"{what} is missing")
+    if isinstance(value, (bool, str, bytes)):
+        raise InputError(f"{what} {_short(value)} is not a number")
     try:
         f = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{what} {value!r} is not a number") from None
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{what} {_short(value)} is not a number") from None
     if not math.isfinite(f) or not low <= f <= high:
-        raise InputError(f"{what} {value!r} is impossible (expected {low:g} to {high:g})")
+        raise InputError(f"{what} {_short(value)} is impossible (expected {low:g} to {high:g})")
     return f
 
 

@@ -19,6 +19,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
+from app.core.checks import shown
+from app.core.ids import check_id
 from app.core.outputs import write_text
 from app.core.textfiles import read_json
 from app.errors import InputError
@@ -26,7 +28,8 @@ from app.store.base import guarded
 from app.store.calibrations import (BIAS_COLS, CLOCK_COLS, HW_COLS, MAX_A4_M, MAX_CLOCK_PPM,
                                     MAX_DELAY_NS, finite)
 from app.store.values import (BiasRecord, ClockOffsetRecord, Conflict, Device, HwDelayRecord,
-                              ImportReport, UwbConfig, iso_time, normalize_eui64, utc_now)
+                              ImportReport, ROLES, UwbConfig, iso_time, normalize_eui64,
+                              utc_now)
 
 FORMAT = "uwbc-calibrations"
 FORMAT_VERSION = 1
@@ -250,6 +253,7 @@ def _parse_export(path: Path) -> list[tuple[Device, dict[str, list[tuple[Any, bo
             eui = normalize_eui64(entry.get("eui64"))
             where = f"{path}: device {eui}"
             cfg = entry.get("uwb_config")
+            _check_info(entry)
             info = Device(eui64=eui, **{k: _opt_text(entry.get(k)) for k in _INFO[:-1]},
                           uwb_config=None if cfg is None else UwbConfig.coerce(cfg).key,
                           first_seen=None if entry.get("first_seen") is None
@@ -267,6 +271,26 @@ def _parse_export(path: Path) -> list[tuple[Device, dict[str, list[tuple[Any, bo
             raise InputError(f"{where}: {exc}") from None
         out.append((info, records))
     return out
+
+
+#: Longest free text of a device (board, antenna, firmware) in an import.
+MAX_INFO_CHARS = 64
+
+
+def _check_info(entry: dict) -> None:
+    """The device fields of an import entry: ids in the id charset, a known role, short text."""
+    for key in ("short_id", "label"):
+        if entry.get(key) not in (None, ""):
+            check_id(entry[key], key)
+    role = entry.get("role")
+    if role is not None and role not in ROLES:
+        raise InputError(f"role {shown(role)} is not one of {', '.join(ROLES)}")
+    for key in ("board", "antenna", "firmware"):
+        v = entry.get(key)
+        if v is not None and (not isinstance(v, str) or len(v) > MAX_INFO_CHARS
+                              or any(ord(c) < 0x20 or ord(c) == 0x7F for c in v)):
+            raise InputError(f"{key} {shown(v)} is not one line of at most {MAX_INFO_CHARS} "
+                             "characters")
 
 
 def _opt_text(value: Any) -> str | None:
