@@ -340,6 +340,11 @@ class Recorder:
                 continue
             st = self.state[it.port]
             msg = it.message
+            if not isinstance(getattr(msg, "seq", None), int):
+                # A command echoed back (a loopback or echoing port) or a reply out of turn:
+                # not a device event; it carries no sequence number to count losses by.
+                log.debug("%s: ignored %s, not a device event", it.port, type(msg).__name__)
+                continue
             st.loss.see(msg.seq, boot=isinstance(msg, P.Boot))
             t = it.time_s - self.t0
             if isinstance(msg, P.Exchange):

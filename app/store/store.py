@@ -23,6 +23,11 @@ _DEVICE_COLS = ("eui64, short_id, role, label, board, antenna, firmware, uwb_con
                 "first_seen, last_seen")
 
 
+
+def _device_row(row) -> Device:
+    """A Device from a database row; a stray BLOB in a text column becomes its hex text."""
+    return Device(*(bytes(v).hex() if isinstance(v, (bytes, memoryview)) else v for v in row))
+
 class CalibrationStore(CalibrationsMixin, SitesMixin, TransferMixin, StoreBase):
     """The local calibration database: devices, calibrations, sites, sessions and journals.
 
@@ -188,7 +193,7 @@ class CalibrationStore(CalibrationsMixin, SitesMixin, TransferMixin, StoreBase):
         rows = self._conn().execute(
             f"SELECT {_DEVICE_COLS} FROM devices ORDER BY coalesce(short_id, label, eui64), eui64"
         ).fetchall()
-        return [Device(*r) for r in rows]
+        return [_device_row(r) for r in rows]
 
     @guarded
     def find_devices(self, short_id: str) -> list[Device]:
@@ -196,12 +201,12 @@ class CalibrationStore(CalibrationsMixin, SitesMixin, TransferMixin, StoreBase):
         rows = self._conn().execute(
             f"SELECT {_DEVICE_COLS} FROM devices WHERE short_id = ? OR label = ? "
             "ORDER BY last_seen DESC", (short_id, short_id)).fetchall()
-        return [Device(*r) for r in rows]
+        return [_device_row(r) for r in rows]
 
     @staticmethod
     def _device(conn, eui: str) -> Device | None:
         row = conn.execute(f"SELECT {_DEVICE_COLS} FROM devices WHERE eui64 = ?", (eui,)).fetchone()
-        return None if row is None else Device(*row)
+        return None if row is None else _device_row(row)
 
     def _device_id(self, conn, eui64: str, create: bool = True) -> int:
         """Row id of a device, adding a bare entry for an unknown EUI-64 when ``create``."""

@@ -89,7 +89,7 @@ class TransferMixin:
             for dev in self.devices():
                 if wanted is not None and dev.eui64 not in wanted:
                     continue
-                entry: dict[str, Any] = {k: getattr(dev, k) for k in
+                entry: dict[str, Any] = {k: _stored_text(getattr(dev, k)) for k in
                                          ("eui64", *_INFO, "first_seen", "last_seen")}
                 for quantity, (cls, table, alias, cols, key, _) in _KINDS.items():
                     rows = conn.execute(
@@ -291,6 +291,13 @@ def _check_info(entry: dict) -> None:
                               or any(ord(c) < 0x20 or ord(c) == 0x7F for c in v)):
             raise InputError(f"{key} {shown(v)} is not one line of at most {MAX_INFO_CHARS} "
                              "characters")
+
+
+def _stored_text(value: Any) -> Any:
+    """A device field as read from the database, as JSON text (a stray BLOB becomes hex)."""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return bytes(value).hex()
+    return value
 
 
 def _opt_text(value: Any) -> str | None:
