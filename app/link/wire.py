@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple
 
+from app.core.ids import is_valid_id
 from app.core.site import UwbConfig
 from app.errors import ProtocolError
 from app.link.framing import encode_frame
@@ -89,6 +90,8 @@ def _label(raw: bytes, what: str) -> str:
     if text.translate(None, _PRINTABLE):  # anything left is not printable ASCII
         raise ProtocolError(f"{what}: label bytes {raw!r} are not printable ASCII")
     label = text.decode("ascii")
+    if label and not is_valid_id(label, LABEL_SIZE):  # labels become ids: names, never paths
+        raise ProtocolError(f"{what}: label {label!r} is not a device id")
     if len(_LABELS) < 4096:
         _LABELS[raw] = label
     return label

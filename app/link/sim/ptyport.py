@@ -18,6 +18,7 @@ import array
 import fcntl
 import logging
 import os
+import secrets
 import select
 import struct
 import termios
@@ -78,8 +79,8 @@ class PtyPort:
         fcntl.ioctl(master, termios.TIOCPKT, struct.pack("i", 1))
         os.set_blocking(master, False)
         self.master = master
-        tmp = self.link_path.with_name(f".{self.link_path.name}.new")
-        tmp.unlink(missing_ok=True)
+        # A fresh, unpredictable name for the new link (never one planted beforehand).
+        tmp = self.link_path.with_name(f".{self.link_path.name}.{secrets.token_hex(8)}.new")
         os.symlink(self.slave_name, tmp)
         os.replace(tmp, self.link_path)
         self.state = self.PLUGGED

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from app.core.constants import TICK_S
+from app.core.ids import check_id
 from app.core.site import Site, site_to_json
 from app.errors import InputError, ProtocolError
 from app.link import protocol as P
@@ -30,6 +31,11 @@ log = logging.getLogger(__name__)
 
 LASER_SIGMA_M = 0.0015
 
+
+
+def port_link_path(port_dir: Path, device_id: str) -> Path:
+    """``port_dir/uwb-<ID>``: built only from a checked id, so it never leaves ``port_dir``."""
+    return Path(port_dir) / f"uwb-{check_id(device_id, 'device id')}"
 
 class Simulator:
     """A running simulated site.
@@ -76,7 +82,7 @@ class Simulator:
         self.port_dir.mkdir(parents=True, exist_ok=True)
         for fw in self.network.devices:
             if fw.spec.usb:
-                port = PtyPort(fw, self.port_dir / f"uwb-{fw.spec.id}")
+                port = PtyPort(fw, port_link_path(self.port_dir, fw.spec.id))
                 port.plug()
                 self.ports[fw.spec.id] = port
         if self.control_path is not None:
