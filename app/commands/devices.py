@@ -55,8 +55,9 @@ def _table_cell(row: DeviceRow, key: str) -> str:
     return _cell(getattr(row, key))
 
 
-def print_table(rows: list[DeviceRow], out=sys.stdout) -> None:
-    """A readable fixed-width table."""
+def print_table(rows: list[DeviceRow], out=None) -> None:
+    """A readable fixed-width table (to ``out``, default the current sys.stdout)."""
+    out = sys.stdout if out is None else out
     cells = [[_table_cell(r, k) for k, _ in _TABLE] for r in rows]
     heads = [h for _, h in _TABLE]
     widths = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(heads)]
@@ -65,8 +66,9 @@ def print_table(rows: list[DeviceRow], out=sys.stdout) -> None:
         print("  ".join(v.ljust(w) for v, w in zip(c, widths)).rstrip(), file=out)
 
 
-def print_csv(rows: list[DeviceRow], out=sys.stdout) -> None:
-    """CSV with the columns of :data:`app.store.listing.COLUMNS`."""
+def print_csv(rows: list[DeviceRow], out=None) -> None:
+    """CSV with the columns of :data:`app.store.listing.COLUMNS` (default: sys.stdout)."""
+    out = sys.stdout if out is None else out
     w = csv.writer(out, lineterminator="\n")
     w.writerow(COLUMNS)
     for r in rows:
