@@ -22,7 +22,25 @@ class _Parser(argparse.ArgumentParser):
     """argparse with exit code 2 and a one-line error (argparse already uses 2)."""
 
     def error(self, message: str) -> None:  # noqa: D401 - argparse override
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
+
+
+#: Longest error message printed [characters]; a value quoted from a file can be huge.
+MAX_MESSAGE_CHARS = 2000
+_LINE_BREAKS = {"\n": "\\n", "\r": "\\r", "\u2028": "\\u2028", "\u2029": "\\u2029",
+                "\x85": "\\x85", "\x0b": "\\x0b", "\x0c": "\\x0c", "\x1c": "\\x1c",
+                "\x1d": "\\x1d", "\x1e": "\\x1e"}
+
+
+def one_line(text: str) -> str:
+    """``text`` as exactly one line: line breaks (a value quoted from a file) escaped."""
+    text = text.strip()
+    for brk, esc in _LINE_BREAKS.items():
+        if brk in text:
+            text = text.replace(brk, esc)
+    if len(text) > MAX_MESSAGE_CHARS:
+        text = text[:MAX_MESSAGE_CHARS - 3] + "..."
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,12 +90,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except UwbcError as exc:
-        print(f"uwbc {args.command}: {exc}", file=sys.stderr)
+        print(f"uwbc {args.command}: {one_line(str(exc))}", file=sys.stderr)
         return exc.exit_code
     except (ValueError, OSError) as exc:
         if args.debug:
             raise
-        print(f"uwbc {args.command}: {InputError(str(exc))}", file=sys.stderr)
+        print(f"uwbc {args.command}: {one_line(str(InputError(str(exc))))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"uwbc {args.command}: interrupted", file=sys.stderr)

@@ -46,15 +46,21 @@ def iso_time(value: Any = None) -> str:
     if value is None:
         return utc_now()
     if isinstance(value, (int, float)) and not isinstance(value, bool):
-        dt = datetime.fromtimestamp(float(value), tz=timezone.utc)
+        try:
+            dt = datetime.fromtimestamp(float(value), tz=timezone.utc)
+        except (OverflowError, OSError, ValueError):
+            raise InputError(f"time {value!r} is not a possible date (seconds since 1970)") from None
     elif isinstance(value, datetime):
         dt = value
-    else:
-        text = str(value).strip()
+    elif isinstance(value, str) and len(value) <= 64:
+        text = value.strip()
         try:
             dt = datetime.fromisoformat(text[:-1] + "+00:00" if text.endswith("Z") else text)
         except ValueError:
             raise InputError(f"time {value!r} is not an ISO 8601 date and time") from None
+    else:
+        shown = repr(value) if len(repr(value)) <= 40 else repr(value)[:37] + "..."
+        raise InputError(f"time {shown} is not an ISO 8601 date and time")
     if dt.tzinfo is None:
         dt = dt.replace(tzinfo=timezone.utc)
     return dt.astimezone(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
