@@ -13,7 +13,7 @@ import sys
 
 from app import __version__
 from app.commands import COMMAND_MODULES
-from app.errors import InputError, UwbcError
+from app.errors import InputError, UwbcError, one_line
 
 log = logging.getLogger(__name__)
 
@@ -23,24 +23,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:  # noqa: D401 - argparse override
         self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
-
-
-#: Longest error message printed [characters]; a value quoted from a file can be huge.
-MAX_MESSAGE_CHARS = 2000
-_LINE_BREAKS = {"\n": "\\n", "\r": "\\r", "\u2028": "\\u2028", "\u2029": "\\u2029",
-                "\x85": "\\x85", "\x0b": "\\x0b", "\x0c": "\\x0c", "\x1c": "\\x1c",
-                "\x1d": "\\x1d", "\x1e": "\\x1e"}
-
-
-def one_line(text: str) -> str:
-    """``text`` as exactly one line: line breaks (a value quoted from a file) escaped."""
-    text = text.strip()
-    for brk, esc in _LINE_BREAKS.items():
-        if brk in text:
-            text = text.replace(brk, esc)
-    if len(text) > MAX_MESSAGE_CHARS:
-        text = text[:MAX_MESSAGE_CHARS - 3] + "..."
-    return text
 
 
 def build_parser() -> argparse.ArgumentParser:

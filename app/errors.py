@@ -5,10 +5,34 @@ input, 3 device or link failure. Library code raises these; only the boundaries 
 """
 
 
+_LINE_BREAKS = {"\r\n": "\\n", "\n": "\\n", "\r": "\\r", "\u2028": "\\u2028",
+                "\u2029": "\\u2029", "\x85": "\\x85", "\x0b": "\\x0b", "\x0c": "\\x0c",
+                "\x1c": "\\x1c", "\x1d": "\\x1d", "\x1e": "\\x1e"}
+#: Longest message [characters]; a value quoted from a file can be huge.
+MAX_MESSAGE_CHARS = 2000
+
+
+def one_line(text: str) -> str:
+    """``text`` as exactly one line: line breaks (in a value quoted from a file) escaped."""
+    text = str(text).strip()
+    for brk, esc in _LINE_BREAKS.items():
+        if brk in text:
+            text = text.replace(brk, esc)
+    if len(text) > MAX_MESSAGE_CHARS:
+        text = text[:MAX_MESSAGE_CHARS - 3] + "..."
+    return text
+
+
 class UwbcError(Exception):
-    """Base of every error meant for the technician; ``str(e)`` is the whole message."""
+    """Base of every error meant for the technician; ``str(e)`` is the whole message.
+
+    The message is always one line (see :func:`one_line`), whatever text it quotes.
+    """
 
     exit_code = 1
+
+    def __str__(self) -> str:
+        return one_line(super().__str__())
 
 
 class InputError(UwbcError, ValueError):

@@ -6,13 +6,14 @@ import argparse
 import json
 import logging
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
 from app.core.bias import LOSSES, fit_bias
+from app.core.checks import MAX_RSSI_DBM, MIN_RSSI_DBM
 from app.core.defaults import default_bias
+from app.core.hwdelay import check_pair_row
 from app.core.outputs import write_text
 from app.core.tables import Column, format_float, read_csv, write_csv
 from app.errors import InputError, QualityError
@@ -64,6 +65,18 @@ def run(args: argparse.Namespace) -> int:
         if bad.any():
             i = int(np.argmax(bad))
             raise InputError(f"{table.where(i, name)}: {table.raw_column(name)[i]!r} is not a finite number")
+    rssi = table["rssi_dbm"]
+    bad = (rssi < MIN_RSSI_DBM) | (rssi > MAX_RSSI_DBM)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"{table.where(i, 'rssi_dbm')}: {table.raw_column('rssi_dbm')[i]!r} is not "
+                         f"an RX level in {MIN_RSSI_DBM:g} ... {MAX_RSSI_DBM:g} dBm")
+    for i in range(len(table)):
+        if not table["measured_m"][i] > 0:
+            raise InputError(f"{table.where(i, 'measured_m')}: {table.raw_column('measured_m')[i]!r} "
+                             "is not a positive distance in metres")
+        check_pair_row(float(table["measured_m"][i]), float(table["true_m"][i]),
+                       table.where(i, "measured_m"))
     start = default_bias(args.channel, args.prf)
     error = table["measured_m"] - table["true_m"]
     try:
@@ -76,13 +89,14 @@ def run(args: argparse.Namespace) -> int:
                 "fix_shape": bool(args.fix_shape),
                 "rssi_range_dbm": [float(table["rssi_dbm"].min()), float(table["rssi_dbm"].max())]})
     out = Path(args.output)
-    write_text(out, json.dumps(doc, indent=2, allow_nan=False) + "\n", inputs=[args.input],
+    write_text(out, json.dumps(doc, indent=2, allow_nan=False) + "\n", inputs=[args.input, args.residuals],
                what="coefficients output")
     if args.residuals:
         model = error - fit.residuals_m
         write_csv(args.residuals, ["rssi_dbm", "error_m", "bias_m", "residual_m"],
                   ([format_float(r, 2), format_float(e, 4), format_float(b, 4), format_float(x, 4)]
-                   for r, e, b, x in zip(table["rssi_dbm"], error, model, fit.residuals_m)))
+                   for r, e, b, x in zip(table["rssi_dbm"], error, model, fit.residuals_m)),
+                  inputs=[args.input, out])
     c = fit.coefficients
     log.info("%s: a1=%.4f a2=%.4f a3=%.2f a4=%.4f rms %.4f m over %d samples (%s)", args.input,
              c.a1, c.a2, c.a3, c.a4, fit.rms_m, fit.n, fit.message)

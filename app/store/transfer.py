@@ -13,7 +13,6 @@ file twice changes nothing the second time.
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
 from dataclasses import asdict
 from pathlib import Path

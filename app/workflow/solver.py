@@ -11,7 +11,6 @@ heatmap, result JSON) and writes its files. Keep every such call here.
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -20,12 +19,11 @@ import numpy as np
 
 from app.core import heatmap as hm
 from app.core.flow import ResultStatus
-from app.core.ranging_data import RangeData, Survey
 from app.core.outputs import lps_yaml, write_text
+from app.core.ranging_data import RangeData, Survey
 from app.core.tables import format_float, write_csv
 from app.core.topology import SolveOptions, TopologyResult, solve_topology
 from app.core.topology_io import result_to_dict, write_json
-from app.errors import InputError
 
 Progress = Callable[[float, str], None]
 

@@ -77,7 +77,7 @@ leaf_values = st.one_of(
     st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=20),
     st.just([]), st.just({}), st.just([1, 2]), st.just({"a": 1}),
     st.integers(min_value=30, max_value=300).map(_deep),  # deeper: test_items, 100,000 levels
-)
+).map(copy.deepcopy)  # a fresh object per case: a later mutation must not change a shared one
 
 
 def _paths(doc, prefix=()):
@@ -178,6 +178,7 @@ def check_result_json(doc) -> None:
         _expect_exit(rc, err, src)
         if rc == 0:
             rows = _safe_csv_cells(out)
+            doc = json.loads(src.read_text(encoding="utf-8"))  # the document as written
             anchors = [d for d in doc["devices"] if d["role"] == "anchor"]
             assert [r["id"] for r in rows] == [d["id"] for d in anchors]
             for r, d in zip(rows, anchors):

@@ -1,0 +1,103 @@
+"""Generated malformed and extreme inputs: >= 10,000 cases per input format.
+
+Runs the checks of tests/hardening/fuzzing.py (exit 0 with a valid result or exit 2 with one
+line, never a traceback) and reports, per format, the cases run, the slowest case and the
+mean time per case as a ratio to a baseline measured in the same run (reading and checking
+the unmodified valid document of that format), and the peak memory growth.
+``UWBC_FUZZ_CASES`` changes the number of cases (default 10,000).
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import sys
+import time
+
+from hypothesis import HealthCheck, given, settings
+
+from tests.hardening import fuzzing
+
+CASES = int(os.environ.get("UWBC_FUZZ_CASES", "10000"))
+#: A case slower than this many baseline cases is reported (bounded time).
+SLOW_RATIO = 2000.0
+
+
+def _maxrss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _run(name: str, n: int) -> tuple[int, float, float, list[str]]:
+    check = fuzzing.FORMATS[name][1]
+    times: list[float] = []
+    failures: list[str] = []
+
+    @settings(max_examples=n, deadline=None, database=None, derandomize=False,
+              suppress_health_check=list(HealthCheck), phases=("generate",))
+    @given(case=fuzzing.strategy(name))
+    def run(case):
+        t0 = time.perf_counter()
+        try:
+            check(case)
+        except AssertionError as exc:  # collected, not fatal: see every kind of failure
+            if len(failures) < 5:
+                failures.append(f"{type(exc).__name__}: {str(exc)[:300]}")
+        except Exception as exc:  # noqa: BLE001 - a traceback the command let through
+            if len(failures) < 5:
+                failures.append(f"{type(exc).__name__}: {str(exc)[:300]} for {repr(case)[:200]}")
+        times.append(time.perf_counter() - t0)
+
+    run()
+    return len(times), sum(times) / max(len(times), 1), max(times, default=0.0), failures
+
+
+def _baseline(name: str) -> float:
+    """Mean time of checking this format's valid document (same path, no mutation)."""
+    base = {"result_json": fuzzing.fresh_result, "heatmap_result": fuzzing.fresh_result,
+            "site_json": fuzzing._site_base, "fleet_export": fuzzing._fleet_base}
+    check = fuzzing.FORMATS[name][1]
+    if name in base:
+        case = base[name]()
+    elif name == "wire":
+        from app.link import events as E  # noqa: F401 - registers the event messages
+        from app.link.protocol import Ack
+        from app.link.wire import Status
+
+        case = Ack(1, 0, Status.OK).encode() * 4
+    else:
+        case = {"csv_pairs": "a,b,measured_m,true_m\n" + "".join(
+                    ",".join(r) + "\n" for r in fuzzing.pairs_rows(rows_per_pair=3)),
+                "csv_ranges": "from,to,range_m,std_m,rssi_dbm\n" + "".join(
+                    ",".join(r) + "\n" for r in fuzzing.RANGES_ROWS),
+                "csv_rss_samples": "rssi_dbm,measured_m,true_m\n" + "".join(
+                    ",".join(r) + "\n" for r in fuzzing.RSS_ROWS),
+                "survey": "id,x,y,z,std_m\n" + "".join(",".join(r) + "\n" for r in fuzzing.SURVEY_ROWS),
+                "ports_file": "A1 /dev/ttyACM0\nA2 /dev/ttyACM1\n"}[name]
+    reps = 5
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        check(case)
+    return (time.perf_counter() - t0) / reps
+
+
+def main() -> int:
+    names = sorted(fuzzing.FORMATS)
+    wanted = [a for a in sys.argv[1:] if a in names]
+    bad = 0
+    print(f"{'format':<17}{'cases':>7}{'mean/base':>11}{'worst/base':>12}{'mem +MB':>9}  result")
+    for name in wanted or names:
+        base = _baseline(name)
+        rss0 = _maxrss_mb()
+        n, mean, worst, failures = _run(name, CASES)
+        grew = _maxrss_mb() - rss0
+        ok = not failures and n >= CASES and worst / base < SLOW_RATIO
+        bad += not ok
+        print(f"{name:<17}{n:>7}{mean / base:>11.2f}{worst / base:>12.1f}{grew:>9.1f}  "
+              f"{'ok' if ok else 'FAILED'}", flush=True)
+        for f in failures:
+            print(f"    {f}")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
