@@ -292,6 +292,15 @@ def _check_info(entry: dict) -> None:
                              "characters")
 
 
+def _std(value: float | None) -> float | None:
+    """An imported standard deviation; exactly 0 is no measured uncertainty (unknown).
+
+    Taken as given, a 0 would win every conflict (smaller uncertainty) however the value was
+    obtained; as unknown it wins none against a measured one.
+    """
+    return None if value == 0 else value
+
+
 def _stored_text(value: Any) -> Any:
     """A device field as read from the database, as JSON text (a stray BLOB becomes hex)."""
     if isinstance(value, (bytes, bytearray, memoryview)):
@@ -319,7 +328,7 @@ def _parse_record(quantity: str, eui: str, item: Any, j: int, key: str) -> tuple
             rec: Any = HwDelayRecord(
                 uwb_config=UwbConfig.coerce(item.get("uwb_config")).key,
                 delay_ns=finite(item.get("delay_ns"), "delay_ns", low=-MAX_DELAY_NS, high=MAX_DELAY_NS),
-                std_ns=finite(item.get("std_ns"), "std_ns", low=0, high=MAX_DELAY_NS, optional=True),
+                std_ns=_std(finite(item.get("std_ns"), "std_ns", low=0, high=MAX_DELAY_NS, optional=True)),
                 **common)
         elif quantity == "bias":
             shape = [finite(item.get(k), k, optional=True) for k in ("a1", "a2", "a3")]
@@ -331,7 +340,7 @@ def _parse_record(quantity: str, eui: str, item: Any, j: int, key: str) -> tuple
             rec = BiasRecord(
                 uwb_config=UwbConfig.coerce(item.get("uwb_config")).key, a1=shape[0], a2=shape[1],
                 a3=shape[2], a4=finite(item.get("a4"), "a4", low=-MAX_A4_M, high=MAX_A4_M),
-                a4_std_m=finite(item.get("a4_std_m"), "a4_std_m", low=0, high=MAX_A4_M, optional=True),
+                a4_std_m=_std(finite(item.get("a4_std_m"), "a4_std_m", low=0, high=MAX_A4_M, optional=True)),
                 rms_m=finite(item.get("rms_m"), "rms_m", low=0, high=MAX_A4_M, optional=True),
                 n=n, **common)
         else:
@@ -341,7 +350,8 @@ def _parse_record(quantity: str, eui: str, item: Any, j: int, key: str) -> tuple
             rec = ClockOffsetRecord(
                 kind=kind, clock_ppm=finite(item.get("clock_ppm"), "clock_ppm", low=-MAX_CLOCK_PPM,
                                             high=MAX_CLOCK_PPM),
-                std_ppm=finite(item.get("std_ppm"), "std_ppm", low=0, high=MAX_CLOCK_PPM, optional=True),
+                std_ppm=_std(finite(item.get("std_ppm"), "std_ppm", low=0, high=MAX_CLOCK_PPM,
+                                    optional=True)),
                 reference=_opt_text(item.get("reference")),
                 temperature_c=finite(item.get("temperature_c"), "temperature_c", low=-60, high=150,
                                      optional=True), **common)

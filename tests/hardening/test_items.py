@@ -414,3 +414,21 @@ def test_low_import_with_a_bad_role_names_the_file_not_the_database(tmp_path):
     doc["devices"][0]["short_id"] = "../../etc"
     rc, _, err = call_uwbc("devices", "--import", write_json(exp, doc), "--db", db)
     assert rc == 2 and one_line_error(err) and "short_id" in err
+
+
+def test_low_an_imported_std_of_zero_does_not_win_a_conflict(tmp_path):
+    from app.store import CalibrationStore
+
+    db, _ = _db(tmp_path)
+    with CalibrationStore(db) as store:
+        store.record_hw_delay("70B3D5B1E0000001", "ch5-prf64-p128-6800kbps", 0.40, 0.02)
+    exp = tmp_path / "e.json"
+    assert call_uwbc("devices", "--export", exp, "--db", db)[0] == 0
+    doc = json.loads(exp.read_text())
+    rec = doc["devices"][0]["hw_delays"][0]
+    rec.update(uid="other", delay_ns=5.0, std_ns=0.0, measured_at="2030-01-01T00:00:00Z")
+    rc, out, err = call_uwbc("devices", "--import", write_json(exp, doc), "--db", db)
+    assert rc == 0, err
+    rc, out, _ = call_uwbc("devices", "--csv", "--db", db)
+    row = next(csv.DictReader(out.splitlines()))
+    assert abs(float(row["hw_delay_ns"]) - 0.40) < 1e-9, row
