@@ -1,9 +1,9 @@
 """Device ids: one charset for every id that enters the tool (site, CSV, imports, wire).
 
 An id is a name, never a path: it may be used to build a file name (``uwb-<ID>`` port links,
-per-device outputs), so it holds only letters, digits, ``_``, ``.`` and ``-``, starts with a
-letter, digit or ``_`` (so never ``.``, ``..``, an option or a spreadsheet formula) and is at
-most :data:`MAX_ID_CHARS` characters long.
+per-device outputs), so it holds only letters, digits, ``_``, ``.``, ``-`` and ``@`` (tag stops
+are ``TAG@K``), starts with a letter, digit or ``_`` (so never ``.``, ``..``, an option or a
+spreadsheet formula) and is at most :data:`MAX_ID_CHARS` characters long.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from app.errors import InputError
 
 #: Longest id accepted anywhere (site ids are further limited to 16, the device label).
 MAX_ID_CHARS = 64
-_ID_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
-RULE = ("letters, digits, '_', '.' and '-' only, starting with a letter, digit or '_', "
+_ID_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.@\-]*")
+RULE = ("letters, digits, '_', '.', '-' and '@' only, starting with a letter, digit or '_', "
         f"at most {MAX_ID_CHARS} characters")
 
 
