@@ -13,7 +13,7 @@ import sys
 
 from app import __version__
 from app.commands import COMMAND_MODULES
-from app.errors import InputError, UwbcError
+from app.errors import InputError, UwbcError, one_line
 
 log = logging.getLogger(__name__)
 
@@ -22,7 +22,7 @@ class _Parser(argparse.ArgumentParser):
     """argparse with exit code 2 and a one-line error (argparse already uses 2)."""
 
     def error(self, message: str) -> None:  # noqa: D401 - argparse override
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -77,12 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except UwbcError as exc:
-        print(f"uwbc {args.command}: {exc}", file=sys.stderr)
+        print(f"uwbc {args.command}: {one_line(str(exc))}", file=sys.stderr)
         return exc.exit_code
     except (ValueError, OSError) as exc:
         if args.debug:
             raise
-        print(f"uwbc {args.command}: {InputError(str(exc))}", file=sys.stderr)
+        print(f"uwbc {args.command}: {one_line(str(InputError(str(exc))))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"uwbc {args.command}: interrupted", file=sys.stderr)

@@ -7,6 +7,7 @@ import csv
 import sys
 from pathlib import Path
 
+from app.core.outputs import check_output, csv_row
 from app.store import CalibrationStore, default_db_path
 from app.store.listing import COLUMNS, DeviceRow, device_table
 
@@ -54,8 +55,9 @@ def _table_cell(row: DeviceRow, key: str) -> str:
     return _cell(getattr(row, key))
 
 
-def print_table(rows: list[DeviceRow], out=sys.stdout) -> None:
-    """A readable fixed-width table."""
+def print_table(rows: list[DeviceRow], out=None) -> None:
+    """A readable fixed-width table (to ``out``, default the current sys.stdout)."""
+    out = sys.stdout if out is None else out
     cells = [[_table_cell(r, k) for k, _ in _TABLE] for r in rows]
     heads = [h for _, h in _TABLE]
     widths = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(heads)]
@@ -64,16 +66,20 @@ def print_table(rows: list[DeviceRow], out=sys.stdout) -> None:
         print("  ".join(v.ljust(w) for v, w in zip(c, widths)).rstrip(), file=out)
 
 
-def print_csv(rows: list[DeviceRow], out=sys.stdout) -> None:
-    """CSV with the columns of :data:`app.store.listing.COLUMNS`."""
+def print_csv(rows: list[DeviceRow], out=None) -> None:
+    """CSV with the columns of :data:`app.store.listing.COLUMNS` (default: sys.stdout)."""
+    out = sys.stdout if out is None else out
     w = csv.writer(out, lineterminator="\n")
     w.writerow(COLUMNS)
     for r in rows:
-        w.writerow([_cell(getattr(r, c)) for c in COLUMNS])
+        w.writerow(csv_row(_cell(getattr(r, c)) for c in COLUMNS))
 
 
 def run(args: argparse.Namespace) -> int:
     path = args.db if args.db is not None else default_db_path()
+    if args.export is not None:
+        # Refused before the database is opened: the export must never replace it.
+        check_output(args.export, [path, args.import_file], "fleet export")
     if args.import_file is None and not (path.exists() and path.stat().st_size > 0):
         # Listing or exporting never creates a database.
         if args.export is not None:

@@ -93,14 +93,23 @@ def run(args: argparse.Namespace) -> int:
 
     from app.core.ranging_data import read_ranges, read_survey
     from app.core.topology import SolveOptions, solve_topology
+    from app.core.outputs import check_output
     from app.core.topology_io import result_to_dict, write_json
+    from app.errors import InputError
     from app.workflow.accept import summary
+    from app.workflow.survey import check_file
 
     data = read_ranges(args.ranges, tags=args.tags)
-    survey = read_survey(args.survey) if args.survey else None
+    survey = None
+    if args.survey:
+        # The one survey check of every command (units, plausible coordinates), as commission.
+        anchors = [d for d, t in zip(data.device_ids, data.is_tag) if not t]
+        check = check_file(args.survey, anchors)
+        if check.problems:
+            raise InputError(f"{args.survey}: {check.problems[0].text()}")
+        survey = read_survey(args.survey)
+    check_output(args.output, [args.ranges, args.survey], "result JSON")
     th = args.tag_height
-    if survey is not None:
-        _check_magnitudes(survey, args.survey)
     opts = SolveOptions(sigma_uwb_m=args.sigma_uwb, sigma_ga_m=args.sigma_ga,
                         range_offset=args.range_offset, reject_sigma=args.reject_sigma,
                         tag_height_m=None if th is None else th[0],
@@ -110,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     doc = result_to_dict(res)
     if verdict is not None:
         doc["acceptance"] = verdict.to_dict()
-    write_json(args.output, doc)
+    write_json(args.output, doc, inputs=[args.ranges, args.survey])
     _print_summary(res, args.output)
     if verdict is not None:
         for note in verdict.notes:
@@ -128,23 +137,6 @@ def run(args: argparse.Namespace) -> int:
             raise QualityError(f"3-sigma of {', '.join(worst)} exceeds --max-sigma3 "
                                f"{args.max_sigma3} m (result written to {args.output})")
     return 0
-
-
-def _check_magnitudes(survey, path: str) -> None:
-    """The survey check every command shares: a table in cm or mm, impossible heights."""
-    import numpy as np
-
-    from app.errors import InputError
-    from app.workflow.survey import magnitude_problems
-
-    rows = [[d] + ["" if not np.isfinite(v) else repr(float(v)) for v in p]
-            for d, p in zip(survey.ids, survey.xyz_m)]
-    problems = magnitude_problems(rows)
-    if problems:
-        p = problems[0]
-        if survey.lines is not None:
-            p = type(p)(p.row, p.column, p.message, int(survey.lines[p.row]))
-        raise InputError(f"{path}: {p.text()}")
 
 
 def _acceptance(data, survey, opts, res):

@@ -17,7 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from app.core import geometry as geo
-from app.core.textfiles import read_json
+from app.core.outputs import write_text
+from app.core.result_schema import check_result_document
+from app.core.textfiles import parse_json, read_json
 from app.core.topology import Outlier, TopologyResult
 from app.errors import InputError
 
@@ -91,9 +93,9 @@ def result_to_dict(res: TopologyResult) -> dict:
     return _clean(doc)
 
 
-def write_result(path: str | os.PathLike[str], res: TopologyResult) -> None:
-    """Write the result JSON atomically (temporary file, then rename)."""
-    write_json(path, result_to_dict(res))
+def write_result(path: str | os.PathLike[str], res: TopologyResult, *, inputs=()) -> None:
+    """Write the result JSON atomically (temporary file, then rename); never onto ``inputs``."""
+    write_json(path, result_to_dict(res), inputs=inputs)
 
 
 #: Keys whose nested lists are written one row per line, not one number per line.
@@ -130,17 +132,10 @@ def _rows_text(rows: list) -> str:
     return ",\n  ".join(fmt % tuple(r) for r in a.tolist())
 
 
-def write_json(path: str | os.PathLike[str], doc: dict) -> None:
-    p = Path(path)
-    if p.parent and not p.parent.exists():
-        raise InputError(f"{p}: folder {p.parent} does not exist")
-    tmp = p.with_name(f".{p.name}.tmp")
-    try:
-        tmp.write_text(json_text(doc), encoding="utf-8")
-        os.replace(tmp, p)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"{p}: cannot write ({exc.strerror})") from None
+def write_json(path: str | os.PathLike[str], doc: dict, *, inputs=()) -> None:
+    """Write a JSON document atomically (:func:`app.core.outputs.write_text`), the big
+    matrices one row per line (:func:`json_text`)."""
+    write_text(path, json_text(doc), inputs=inputs, what="JSON output")
 
 
 def _num(v, where: str) -> float:
@@ -163,6 +158,7 @@ def _matrix(v, shape, where: str) -> np.ndarray:
 
 def result_from_dict(doc: dict, source: str = "<result>") -> TopologyResult:
     """Parse a result document; InputError names the file and the bad key."""
+    check_result_document(doc, source)  # the schema first: below, every value is usable
     if not isinstance(doc, dict):
         raise InputError(f"{source}: not a result file (expected a JSON object)")
     devs = doc.get("devices")
@@ -256,9 +252,5 @@ def result_to_json(res: TopologyResult) -> str:
 
 def result_from_json(text: str, source: str = "<result>") -> TopologyResult:
     """Parse result JSON text (see :func:`result_from_dict`)."""
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{source}: line {exc.lineno}, column {exc.colno}: not valid JSON "
-                         f"({exc.msg})") from None
+    doc = parse_json(text, source)
     return result_from_dict(doc, source=source)

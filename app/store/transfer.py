@@ -13,19 +13,22 @@ file twice changes nothing the second time.
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
+from app.core.checks import shown
+from app.core.ids import check_id
+from app.core.outputs import write_text
 from app.core.textfiles import read_json
 from app.errors import InputError
 from app.store.base import guarded
 from app.store.calibrations import (BIAS_COLS, CLOCK_COLS, HW_COLS, MAX_A4_M, MAX_CLOCK_PPM,
                                     MAX_DELAY_NS, finite)
 from app.store.values import (BiasRecord, ClockOffsetRecord, Conflict, Device, HwDelayRecord,
-                              ImportReport, UwbConfig, iso_time, normalize_eui64, utc_now)
+                              ImportReport, ROLES, UwbConfig, iso_time, normalize_eui64,
+                              utc_now)
 
 FORMAT = "uwbc-calibrations"
 FORMAT_VERSION = 1
@@ -85,7 +88,7 @@ class TransferMixin:
             for dev in self.devices():
                 if wanted is not None and dev.eui64 not in wanted:
                     continue
-                entry: dict[str, Any] = {k: getattr(dev, k) for k in
+                entry: dict[str, Any] = {k: _stored_text(getattr(dev, k)) for k in
                                          ("eui64", *_INFO, "first_seen", "last_seen")}
                 for quantity, (cls, table, alias, cols, key, _) in _KINDS.items():
                     rows = conn.execute(
@@ -103,14 +106,8 @@ class TransferMixin:
         doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "exported_at": utc_now(),
                "source": self.path.name, "devices": devices_out}
         if path is not None:
-            target = Path(path)
-            tmp = target.with_name(f".{target.name}.tmp")
-            try:
-                tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-                os.replace(tmp, target)
-            except OSError as exc:
-                tmp.unlink(missing_ok=True)
-                raise InputError(f"{target}: cannot write ({exc.strerror})") from None
+            write_text(path, json.dumps(doc, indent=1) + "\n", inputs=[self.path],
+                       what="fleet export")
         return doc
 
     @guarded
@@ -255,6 +252,7 @@ def _parse_export(path: Path) -> list[tuple[Device, dict[str, list[tuple[Any, bo
             eui = normalize_eui64(entry.get("eui64"))
             where = f"{path}: device {eui}"
             cfg = entry.get("uwb_config")
+            _check_info(entry)
             info = Device(eui64=eui, **{k: _opt_text(entry.get(k)) for k in _INFO[:-1]},
                           uwb_config=None if cfg is None else UwbConfig.coerce(cfg).key,
                           first_seen=None if entry.get("first_seen") is None
@@ -272,6 +270,42 @@ def _parse_export(path: Path) -> list[tuple[Device, dict[str, list[tuple[Any, bo
             raise InputError(f"{where}: {exc}") from None
         out.append((info, records))
     return out
+
+
+#: Longest free text of a device (board, antenna, firmware) in an import.
+MAX_INFO_CHARS = 64
+
+
+def _check_info(entry: dict) -> None:
+    """The device fields of an import entry: ids in the id charset, a known role, short text."""
+    for key in ("short_id", "label"):
+        if entry.get(key) not in (None, ""):
+            check_id(entry[key], key)
+    role = entry.get("role")
+    if role is not None and role not in ROLES:
+        raise InputError(f"role {shown(role)} is not one of {', '.join(ROLES)}")
+    for key in ("board", "antenna", "firmware"):
+        v = entry.get(key)
+        if v is not None and (not isinstance(v, str) or len(v) > MAX_INFO_CHARS
+                              or any(ord(c) < 0x20 or ord(c) == 0x7F for c in v)):
+            raise InputError(f"{key} {shown(v)} is not one line of at most {MAX_INFO_CHARS} "
+                             "characters")
+
+
+def _std(value: float | None) -> float | None:
+    """An imported standard deviation; exactly 0 is no measured uncertainty (unknown).
+
+    Taken as given, a 0 would win every conflict (smaller uncertainty) however the value was
+    obtained; as unknown it wins none against a measured one.
+    """
+    return None if value == 0 else value
+
+
+def _stored_text(value: Any) -> Any:
+    """A device field as read from the database, as JSON text (a stray BLOB becomes hex)."""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return bytes(value).hex()
+    return value
 
 
 def _opt_text(value: Any) -> str | None:
@@ -294,7 +328,7 @@ def _parse_record(quantity: str, eui: str, item: Any, j: int, key: str) -> tuple
             rec: Any = HwDelayRecord(
                 uwb_config=UwbConfig.coerce(item.get("uwb_config")).key,
                 delay_ns=finite(item.get("delay_ns"), "delay_ns", low=-MAX_DELAY_NS, high=MAX_DELAY_NS),
-                std_ns=finite(item.get("std_ns"), "std_ns", low=0, high=MAX_DELAY_NS, optional=True),
+                std_ns=_std(finite(item.get("std_ns"), "std_ns", low=0, high=MAX_DELAY_NS, optional=True)),
                 **common)
         elif quantity == "bias":
             shape = [finite(item.get(k), k, optional=True) for k in ("a1", "a2", "a3")]
@@ -306,7 +340,7 @@ def _parse_record(quantity: str, eui: str, item: Any, j: int, key: str) -> tuple
             rec = BiasRecord(
                 uwb_config=UwbConfig.coerce(item.get("uwb_config")).key, a1=shape[0], a2=shape[1],
                 a3=shape[2], a4=finite(item.get("a4"), "a4", low=-MAX_A4_M, high=MAX_A4_M),
-                a4_std_m=finite(item.get("a4_std_m"), "a4_std_m", low=0, high=MAX_A4_M, optional=True),
+                a4_std_m=_std(finite(item.get("a4_std_m"), "a4_std_m", low=0, high=MAX_A4_M, optional=True)),
                 rms_m=finite(item.get("rms_m"), "rms_m", low=0, high=MAX_A4_M, optional=True),
                 n=n, **common)
         else:
@@ -316,7 +350,8 @@ def _parse_record(quantity: str, eui: str, item: Any, j: int, key: str) -> tuple
             rec = ClockOffsetRecord(
                 kind=kind, clock_ppm=finite(item.get("clock_ppm"), "clock_ppm", low=-MAX_CLOCK_PPM,
                                             high=MAX_CLOCK_PPM),
-                std_ppm=finite(item.get("std_ppm"), "std_ppm", low=0, high=MAX_CLOCK_PPM, optional=True),
+                std_ppm=_std(finite(item.get("std_ppm"), "std_ppm", low=0, high=MAX_CLOCK_PPM,
+                                    optional=True)),
                 reference=_opt_text(item.get("reference")),
                 temperature_c=finite(item.get("temperature_c"), "temperature_c", low=-60, high=150,
                                      optional=True), **common)

@@ -11,7 +11,6 @@ heatmap, result JSON) and writes its files. Keep every such call here.
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -20,11 +19,12 @@ import numpy as np
 
 from app.core import heatmap as hm
 from app.core.flow import ResultStatus
+from app.core.outputs import write_text
+from app.errors import InputError
 from app.core.ranging_data import RangeData, Survey
 from app.core.tables import format_float, write_csv
 from app.core.topology import SolveOptions, TopologyResult, solve_topology
 from app.core.topology_io import result_to_dict, write_json
-from app.errors import InputError
 
 Progress = Callable[[float, str], None]
 
@@ -140,8 +140,6 @@ def residuals(result: TopologyResult, data: RangeData) -> dict[tuple[str, str], 
 
 
 # --- files ----------------------------------------------------------------------------------
-_PLAIN = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]*$|^[0-9]+$")
-_YAML_WORDS = {"y", "yes", "n", "no", "true", "false", "on", "off", "null", "~"}
 
 
 def result_document(result: TopologyResult) -> dict:
@@ -183,12 +181,6 @@ def write_anchors_json(path: Path, result: TopologyResult) -> None:
     write_json(path, doc)
 
 
-def _yaml_key(d: str) -> str:
-    if _PLAIN.match(d) and d.lower() not in _YAML_WORDS:
-        return d
-    return '"' + d.replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
 def lps_ids(ids) -> dict[str, int]:
     """Integer anchor ids 0-255 for the Loco Positioning System: the labels themselves when
     every one is already such a number, else 0, 1, ... in id order."""
@@ -211,14 +203,7 @@ def write_anchors_lps_yaml(path: Path, result: TopologyResult) -> dict[str, int]
     for k in sorted(idx, key=lambda k: ids[result.ids[k]]):
         x, y, z = result.positions_m[k]
         lines.append(f"{ids[result.ids[k]]}: {{x: {x:.4f}, y: {y:.4f}, z: {z:.4f}}}")
-    p = Path(path)
-    tmp = p.with_name(f".{p.name}.tmp")
-    try:
-        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-        tmp.replace(p)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"{p}: cannot write ({exc.strerror})") from None
+    write_text(path, "\n".join(lines) + "\n", what="LPS YAML output")
     return ids
 
 

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from app.core.constants import TICK_S
+from app.core.ids import check_id
 from app.core.site import Site, site_to_json
 from app.errors import InputError, ProtocolError
 from app.link import protocol as P
@@ -36,6 +37,12 @@ LASER_SIGMA_M = 0.0015
 def vars_of(record) -> dict:
     """A calibration record as a dict (for ``truth``)."""
     return {k: getattr(record, k) for k in record.__dataclass_fields__}
+
+
+
+def port_link_path(port_dir: Path, device_id: str) -> Path:
+    """``port_dir/uwb-<ID>``: built only from a checked id, so it never leaves ``port_dir``."""
+    return Path(port_dir) / f"uwb-{check_id(device_id, 'device id')}"
 
 
 class Simulator(InstallerCommands):
@@ -84,7 +91,7 @@ class Simulator(InstallerCommands):
         self.port_dir.mkdir(parents=True, exist_ok=True)
         for fw in self.network.devices:
             if fw.spec.usb:
-                port = PtyPort(fw, self.port_dir / f"uwb-{fw.spec.id}")
+                port = PtyPort(fw, port_link_path(self.port_dir, fw.spec.id))
                 port.plug()
                 self.ports[fw.spec.id] = port
         if self.control_path is not None:
