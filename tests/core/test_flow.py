@@ -236,6 +236,7 @@ _BREAK = {
     PageId.TOPOLOGY: (lambda s: setattr(s, "stops", {}), "0 of at least 4 tag stops"),
     PageId.SURVEY: (lambda s: setattr(s, "survey", None), "enter the surveyed positions"),
     PageId.UNCERTAINTY: (lambda s: setattr(s, "result", None), "no solve with the survey"),
+    PageId.VERIFY: (lambda s: setattr(s, "verification", None), "verification"),
     PageId.EXPORT: (lambda s: setattr(s, "exported", ()), "nothing exported"),
 }
 
