@@ -1,7 +1,10 @@
 """Device calibration benchmarks: vectorised TWR speed, the paper's headline, real LOS bias.
 
 1. ``twr`` on 1 000 000 exchanges, vectorised, against a plain Python loop over the same
-   exchanges in the same run (target: >= 50x), with a check that both agree.
+   exchanges in the same run (target: >= 50x), with a check that both agree. The loop does
+   the same work as the vectorised path: the four intervals with the 40-bit wrap, eq. 2,
+   eq. 1, the Final's clock ratio checked against +-100 ppm (NaN and source "none"
+   outside it), eq. 7 and the ppm, and returns the same five columns as arrays.
 2. The paper's headline on simulated devices (tests/core/headline.py): calibrated SS-TWR
    and DS-TWR mean <= 0.007 m and 3-sigma <= 0.10 m.
 3. The tanh bias model on the real Hanyang LOS data, fitted on some distances and tested
@@ -25,10 +28,13 @@ SPEEDUP_TARGET = 50.0
 
 
 def _python_loop(stamps: dict[str, list[int]], bits: int = 40):
-    """The same ranges one exchange at a time, in plain Python."""
+    """The same ranges one exchange at a time, in plain Python: the same checks and the same
+    output columns (arrays) as :func:`twr.ranges_from_stamps`."""
     mask = (1 << bits) - 1
     c = SPEED_OF_LIGHT_AIR_M_S
-    out = []
+    lo, hi = 1.0 - twr.MAX_RELATIVE_PPM * twr.PPM, 1.0 + twr.MAX_RELATIVE_PPM * twr.PPM
+    nan = float("nan")
+    out, source = [], []
     for ptx, prx, rtx, rrx, ftx, frx in zip(stamps["poll_tx"], stamps["poll_rx"], stamps["resp_tx"],
                                             stamps["resp_rx"], stamps["final_tx"], stamps["final_rx"]):
         ra = float((rrx - ptx) & mask)
@@ -38,9 +44,14 @@ def _python_loop(stamps: dict[str, list[int]], bits: int = 40):
         ds = (ra * rb - da * db) / (ra + rb + da + db) * TICK_S * c
         ss = 0.5 * (ra - db) * TICK_S * c
         ratio = (rb + db) / (ra + da)
-        cfo = 0.5 * (ra - db * (1.0 / ratio)) * TICK_S * c
-        out.append((ds, ss, cfo, (ratio - 1.0) * 1e6))
-    return out
+        if lo <= ratio <= hi:
+            cfo = 0.5 * (ra - db / ratio) * TICK_S * c
+            out.append((ds, ss, cfo, (ratio - 1.0) * 1e6))
+            source.append(twr.SOURCE_FINAL)
+        else:  # an implausible clock ratio: no eq. 7 range, as the vectorised path
+            out.append((ds, ss, nan, nan))
+            source.append(twr.SOURCE_NONE)
+    return np.array(out), np.array(source, dtype=np.int8)
 
 
 def _vectorised(stamps: dict[str, np.ndarray], bits: int = 40):
@@ -64,20 +75,23 @@ def bench_speed() -> bool:
     loop = np.inf
     for _ in range(2):
         t0 = time.perf_counter()
-        slow = _python_loop(as_lists)
+        slow, slow_source = _python_loop(as_lists)
         loop = min(loop, time.perf_counter() - t0)
-    slow = np.array(slow)
+    same_source = bool(np.array_equal(fast.ratio_source, slow_source))
     same_ds = bool(np.array_equal(fast.ds_twr_m, slow[:, 0]))
+    same_source &= bool(np.array_equal(np.isnan(fast.ss_twr_cfo_m), np.isnan(slow[:, 2])))
     agree = max(float(np.max(np.abs(fast.ss_twr_m - slow[:, 1]))),
-                float(np.max(np.abs(fast.ss_twr_cfo_m - slow[:, 2]))),
-                float(np.max(np.abs(fast.responder_ppm - slow[:, 3])) * 1e-6))
+                float(np.nanmax(np.abs(fast.ss_twr_cfo_m - slow[:, 2]))),
+                float(np.nanmax(np.abs(fast.responder_ppm - slow[:, 3])) * 1e-6))
     ratio = loop / best
     print(f"twr on {N_EXCHANGES:,} exchanges (DS, SS, eq. 7, ppm; 40-bit wrap), best of 10 / 2 runs")
     print(f"  {'vectorised (numpy)':28s} {best:8.3f} s   {best / N_EXCHANGES * 1e9:7.1f} ns/exchange")
     print(f"  {'plain Python loop':28s} {loop:8.3f} s   {loop / N_EXCHANGES * 1e9:7.1f} ns/exchange")
     print(f"  {'speed-up':28s} {ratio:8.1f} x   (target >= {SPEEDUP_TARGET:g} x)")
-    print(f"  ds_twr_m bit for bit equal: {same_ds}; other columns agree to {agree:.1e} m")
-    return ratio >= SPEEDUP_TARGET and same_ds and agree < 1e-9
+    print(f"  ds_twr_m bit for bit equal: {same_ds}; other columns agree to {agree:.1e} m; "
+          f"ratio sources equal: {same_source}")
+    print("  (the loop does the vectorised path's work: ratio check, source column, arrays out)")
+    return ratio >= SPEEDUP_TARGET and same_ds and same_source and agree < 1e-9
 
 
 def bench_headline() -> bool:

@@ -97,6 +97,10 @@ def bench_add() -> bool:
     print(f"{'collector add (batches of 500)':<40} {best_fast:8.3f} s  {rate:10.0f} exchanges/s")
     print(f"{'plain Python, same rows':<40} {best_slow:8.3f} s  {ROWS / best_slow:10.0f} exchanges/s"
           f"   ratio {best_slow / best_fast:5.2f}x")
+    print("  (not the same work: the collector also skips rows with a missing stamp, keeps the "
+          "initiators' eq. 7 rows,\n   computes each responder's clock ratio (ppm), assigns tag "
+          "stops and takes a lock; both read\n   the rows in Python, so a ratio near 1 is expected "
+          "and the target is the rate)")
     t_snap = np.inf
     for _ in range(5):
         c.add(rows[:BATCH])  # something new, so the snapshot is rebuilt

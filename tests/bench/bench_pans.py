@@ -54,6 +54,9 @@ def main() -> int:
     print(f"{'LineBuffer + classify_line':<34}{rate_fast:>12.0f}{rate_fast / uart_lines_per_s:>18.1f}")
     print(f"{'baseline: simulator regex check':<34}{rate_base:>12.0f}{rate_base / uart_lines_per_s:>18.1f}")
     print(f"parser / baseline: {rate_fast / rate_base:.2f}; target: >= {TARGET_MARGIN:g}x the UART")
+    print("  (not the same work: the baseline only matches already split lines against one regular\n"
+          "   expression; the parser also splits the byte chunks into lines and turns each line into\n"
+          "   a record with its numbers, so the baseline is a lower bound of the cost, not a rival path)")
     return 0 if rate_fast >= TARGET_MARGIN * uart_lines_per_s else 1
 
 
