@@ -161,3 +161,37 @@ def los_side_b(e_m: np.ndarray, base_var: np.ndarray, one_h: np.ndarray) -> floa
     a = base_var[short]
     return max(_solve_b(lambda b: MAD_TO_SIGMA * float(np.median(u / np.sqrt(a + b * b + 1e-12)))
                         - 1.0), MIN_SIGMA_M)
+
+
+#: Long-side over short-side scale above which the residuals count as NLOS-skewed.
+SKEW_RATIO = 1.5
+
+
+def side_scales(e_m: np.ndarray, base_var: np.ndarray, one_h: np.ndarray) -> tuple[float, float]:
+    """MAD-scale [m] of the short (e < 0) and of the long (e > 0) residuals, each normalised
+    by sqrt(1 - h) and net of the row variance; NaN for a side with fewer than 3."""
+    u = np.abs(e_m) / np.sqrt(one_h)
+    out = []
+    for side in (e_m < 0, e_m > 0):
+        if side.sum() < 3:
+            out.append(float("nan"))
+            continue
+        s2 = (MAD_TO_SIGMA * float(np.median(u[side]))) ** 2 - float(np.median(base_var[side]))
+        out.append(float(np.sqrt(max(s2, MIN_SIGMA_M ** 2))))
+    return out[0], out[1]
+
+
+def nlos_skewed(e_m: np.ndarray, base_var: np.ndarray, one_h: np.ndarray) -> bool:
+    """True when the long residuals are clearly wider than the short ones (ratio of their
+    MAD-scales above :data:`SKEW_RATIO`): NLOS excess is in the set, the line-of-sight side is
+    the honest test scale. A few gross outliers leave the medians, and so this, unmoved."""
+    short, long_ = side_scales(e_m, base_var, one_h)
+    return bool(np.isfinite(short) and np.isfinite(long_) and long_ > SKEW_RATIO * short)
+
+
+def two_sided_b(e_m: np.ndarray, base_var: np.ndarray, one_h: np.ndarray) -> float:
+    """Link sigma b [m] from all residuals normalised by sqrt((a + b^2)(1 - h)): their
+    MAD-scale is 1 (robust to the few outliers of a mostly line-of-sight site)."""
+    u = np.abs(e_m) / np.sqrt(one_h)
+    return max(_solve_b(lambda b: MAD_TO_SIGMA * float(np.median(u / np.sqrt(base_var + b * b + 1e-12)))
+                        - 1.0), MIN_SIGMA_M)

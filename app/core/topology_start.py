@@ -124,12 +124,16 @@ def sigma_hook(prep: Prepared, state: dict):
         new = links.classical_b(e, base, one_h)
         if not np.isfinite(new):
             return False
-        if not final:
+        if not final and links.nlos_skewed(e, base, one_h):
             los = links.los_side_rms_b(e, base, one_h)
             if np.isfinite(los):
                 # clearly inflated by the outliers still in the set: the LOS side; else at
                 # most 1.25 times it (marginal residuals are often the smear of an outlier)
                 new = 1.1 * los if new > 2.0 * los else min(new, 1.25 * los)
+        elif not final:
+            # symmetric residuals (a few gross outliers at most): at most 1.25 times the
+            # two-sided robust scale, so the outliers still in the set do not mask one another
+            new = min(new, 1.25 * links.two_sided_b(e, base, one_h))
         old = state["sigma"]
         state["sigma"] = new
         set_sigma(model, prep, new)
@@ -147,7 +151,10 @@ def _los_b(model: nls.Model, prep: Prepared, fit: nls.Fit) -> float:
     npair = model.n_pairs
     lin = nls.linearise(model, fit.x, fit.offset_m)
     e = lin.s[:npair] * model.pair_sigma_m
-    b = links.los_side_b(e, prep.links.base_var_m2, np.full(npair, 1.0 / 1.15 ** 2))
+    one_h = np.full(npair, 1.0 / 1.15 ** 2)
+    if not links.nlos_skewed(e, prep.links.base_var_m2, one_h):
+        return links.two_sided_b(e, prep.links.base_var_m2, one_h)
+    b = links.los_side_b(e, prep.links.base_var_m2, one_h)
     if not np.isfinite(b):
         b = max(links.MAD_TO_SIGMA * float(np.median(np.abs(e))) * 1.15, 1e-4)
     return b
