@@ -93,6 +93,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tag-height", type=tag_height, metavar="M[:STD]",
                    help="the tag rides on a tripod at height M in the survey frame, std STD "
                    "(default 0.05 m): soft height rows for the tag stops in the solve")
+    p.add_argument("--device-offsets", action="store_true",
+                   help="estimate one range offset per device with the positions in the solve "
+                   "(devices without hardware-delay calibration); see uwbc solve")
     p.add_argument("--heatmap-step", type=_positive, metavar="M",
                    help="heatmap cell size [m] (default: about 200 cells across)")
     p.add_argument("--max-sigma3", type=_positive, metavar="M",
@@ -126,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
                              reference_clock=args.reference_clock, sigma_uwb_m=args.sigma_uwb,
                              max_sigma3_m=args.max_sigma3, heatmap_step_m=args.heatmap_step,
                              timeout_s=args.timeout, tag_height=args.tag_height,
+                             device_offsets=args.device_offsets,
                              verify_path=args.verify, technician=args.technician or "")
     t0 = time.monotonic()
     stop = threading.Event()

@@ -6,7 +6,7 @@ import argparse
 import logging
 import math
 
-from app.errors import QualityError
+from app.errors import InputError, QualityError
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--range-offset", action="store_true",
                    help="also estimate one range offset [m] common to all ranges (devices "
                    "without hardware-delay calibration); reported in the result")
+    p.add_argument("--device-offsets", action="store_true",
+                   help="estimate one range offset [m] per device (uncalibrated antenna "
+                   "delays; a tag stop T1@3 belongs to device T1) with the positions; "
+                   "reported with their std, and the devices whose offset is not "
+                   "identifiable one by one are named. Excludes --range-offset")
     p.add_argument("--tag-height", type=tag_height, metavar="M[:STD]",
                    help="every tag stop stood at height M in the survey frame (a tripod), "
                    f"std STD (default {TAG_HEIGHT_STD_M} m): soft height rows for the stops "
@@ -96,6 +101,9 @@ def run(args: argparse.Namespace) -> int:
     from app.core.topology_io import result_to_dict, write_json
     from app.workflow.accept import summary
 
+    if args.device_offsets and args.range_offset:
+        raise InputError("--device-offsets and --range-offset exclude each other (the device "
+                         "offsets include the common one)")
     data = read_ranges(args.ranges, tags=args.tags)
     survey = read_survey(args.survey) if args.survey else None
     th = args.tag_height
@@ -103,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
         _check_magnitudes(survey, args.survey)
     opts = SolveOptions(sigma_uwb_m=args.sigma_uwb, sigma_ga_m=args.sigma_ga,
                         range_offset=args.range_offset, reject_sigma=args.reject_sigma,
+                        device_offsets=args.device_offsets,
                         tag_height_m=None if th is None else th[0],
                         tag_height_std_m=TAG_HEIGHT_STD_M if th is None else th[1])
     res = solve_topology(data, survey, opts)
@@ -182,6 +191,13 @@ def _print_summary(res, path: str) -> None:
                   f"{o.residual_m:+.3f} m ({o.normalised:+.1f} sigma)")
     if res.range_offset_std_m:
         print(f"range offset {res.range_offset_m:+.3f} m +- {res.range_offset_std_m:.3f} m")
+    est = res.device_offsets
+    if est is not None:
+        print(f"mean link offset {est.mean_link_offset_m:+.3f} m +- "
+              f"{est.mean_link_offset_std_m:.3f} m; per device [m]:")
+        for o in est.offsets:
+            flag = "" if o.identifiable else "  (not identifiable alone)"
+            print(f"  {o.device_id:<10}{o.offset_m:+.3f} +- {o.std_m:.3f}  {o.links} links{flag}")
     for w in res.warnings:
         print(f"warning: {w}")
     if not res.success:

@@ -36,6 +36,7 @@ class SolveOptions:
     sigma_uwb_m : range sigma [m] for rows without std_m; None estimates it a posteriori.
     sigma_ga_m : survey sigma [m] for survey rows without std_m (eq. 16's sigma_GA).
     range_offset : also estimate one common range offset [m] (uncalibrated delays).
+    device_offsets : one range offset per device instead (app.core.device_offsets).
     reject_sigma, readmit_sigma : thresholds of the normalised-residual test.
     min_ranges : a device keeps at least this many ranges.
     tags_below : keep tag stops below the anchors during the robust pass and prefer, among
@@ -56,6 +57,7 @@ class SolveOptions:
     mirror_delta_chi2: float = 50.0
     tag_height_m: float | None = None
     tag_height_std_m: float = 0.05
+    device_offsets: bool = False
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -117,6 +119,7 @@ class TopologyResult:
     unlocated: tuple[str, ...] = ()
     per_device: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)
+    device_offsets: object = None   # app.core.device_offsets.OffsetEstimate when estimated
 
     def position(self, device_id: str) -> np.ndarray:
         return self.positions_m[self.ids.index(device_id)]
@@ -154,6 +157,9 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     be solved); a fit that does not converge is returned with ``success`` False.
     """
     opts = options or SolveOptions()
+    if opts.device_offsets and not _depth:
+        from app.core import device_offsets
+        return device_offsets.solve(data, survey, opts, progress, should_stop)
     _progress(progress, 0.0, "checking the measurements")
     if not _depth:
         data = canonical(data)      # any row order and link direction: the same result

@@ -80,6 +80,8 @@ def result_to_dict(res: TopologyResult) -> dict:
         "message": res.message,
         "range_offset_m": res.range_offset_m,
         "range_offset_std_m": res.range_offset_std_m,
+        **({"device_offsets": res.device_offsets.as_dict()}
+           if res.device_offsets is not None else {}),
         "chi2": res.chi2, "dof": res.dof, "iterations": res.iterations, "rounds": res.rounds,
         "mirror_delta_chi2": res.mirror_delta_chi2,
         "max_range_m": res.max_range_m,

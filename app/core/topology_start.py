@@ -152,8 +152,6 @@ def _los_b(model: nls.Model, prep: Prepared, fit: nls.Fit) -> float:
     lin = nls.linearise(model, fit.x, fit.offset_m)
     e = lin.s[:npair] * model.pair_sigma_m
     one_h = np.full(npair, 1.0 / 1.15 ** 2)
-    if not links.nlos_skewed(e, prep.links.base_var_m2, one_h):
-        return links.two_sided_b(e, prep.links.base_var_m2, one_h)
     b = links.los_side_b(e, prep.links.base_var_m2, one_h)
     if not np.isfinite(b):
         b = max(links.MAD_TO_SIGMA * float(np.median(np.abs(e))) * 1.15, 1e-4)

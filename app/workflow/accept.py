@@ -31,14 +31,17 @@ class Accepted:
 
 def solve_and_accept(data: RangeData, survey: Survey, *, sigma_uwb_m: float | None = None,
                      progress=None, should_stop=None, relative=None,
-                     tag_height: tuple[float, float] | None = None) -> Accepted:
+                     tag_height: tuple[float, float] | None = None,
+                     device_offsets: bool = False) -> Accepted:
     """Both solves and the verdict. ``relative``: a relative solve of the same data already
     at hand (else it is computed). ``tag_height``: (m, std m) of the tag stops, for the
-    aligned solve (app.workflow.solver.solve)."""
+    aligned solve (app.workflow.solver.solve); ``device_offsets``: one range offset per device
+    in the aligned solve."""
     error = ""
     try:
         aligned = solver.solve(data, survey, sigma_uwb_m=sigma_uwb_m, progress=progress,
-                               should_stop=should_stop, tag_height=tag_height)
+                               should_stop=should_stop, tag_height=tag_height,
+                               device_offsets=device_offsets)
     except CalibrationError as exc:
         aligned, error = None, str(exc)
     if relative is None:

@@ -52,6 +52,7 @@ class CommissionOptions:
     max_sigma3_m: float | None = None
     heatmap_step_m: float | None = None
     tag_height: tuple[float, float] | None = None     # (m, std m): the tag on a tripod
+    device_offsets: bool = False                      # one range offset per device
     #: Seconds (host) to wait for a pair's or a stop's data before giving up.
     timeout_s: float = 60.0
     #: Verification points CSV (id,x,y,z[,std_m]): the tag is put on each after the solve.
@@ -275,7 +276,7 @@ class _Run:
         # acceptance gate: the survey against the ranges' own shape (app.workflow.accept)
         acc = accept.solve_and_accept(self.ranges, self.check.survey, sigma_uwb_m=sigma,
                                       progress=lambda f, t: say(0.8 + 0.1 * f, f"solve: {t}"),
-                                      should_stop=self.stop, tag_height=opts.tag_height)
+                                      should_stop=self.stop, tag_height=opts.tag_height, device_offsets=opts.device_offsets)
         s.acceptance = self.report.acceptance = acc.acceptance
         res = acc.aligned
         for note in acc.acceptance.notes:

@@ -32,12 +32,14 @@ Progress = Callable[[float, str], None]
 def solve(data: RangeData, survey: Survey | None, *, sigma_uwb_m: float | None = None,
           sigma_ga_m: float = 0.01, progress: Progress | None = None,
           should_stop: Callable[[], bool] | None = None,
-          tag_height: tuple[float, float] | None = None) -> TopologyResult:
+          tag_height: tuple[float, float] | None = None,
+          device_offsets: bool = False) -> TopologyResult:
     """Anchor and tag-stop positions with covariances (relative without a survey).
 
     ``tag_height``: (height [m], std [m]) of every tag stop in the survey frame (the tag on
-    a tripod), or None."""
+    a tripod), or None. ``device_offsets``: one range offset per device (app.core.device_offsets)."""
     opts = SolveOptions(sigma_uwb_m=sigma_uwb_m, sigma_ga_m=sigma_ga_m,
+                        device_offsets=device_offsets,
                         **({} if tag_height is None else
                            {"tag_height_m": float(tag_height[0]),
                             "tag_height_std_m": float(tag_height[1])}))

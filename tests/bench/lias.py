@@ -3,7 +3,7 @@
 Static/README.md (2022/8/14): 8 anchors surveyed in a hall about 10 x 6 x 4 m (all at
 z ~ 1.04 m), a trolley with 3 tags (lever arms in the trolley frame) parked at 5 poses;
 files ``UWB_static_exp_8_14_pos{k}_deg_0.csv.gz`` hold ~10 500 rows of ``time, a0-t0, ...,
-a7-t2`` ranges in metres. Each (pose, tag) is one tag stop ``T<tag>P<pose>``; anchors are
+a7-t2`` ranges in metres. Each (pose, tag) is one tag stop ``T<tag>@P<pose>`` (a stop of the device ``T<tag>``); anchors are
 ``A0``..``A7``. Only anchor-to-tag ranges exist (a bipartite ranging graph).
 """
 
@@ -56,7 +56,7 @@ def load(realdata: Path, every: int = 50) -> RangeData:
                         continue
                     if np.isfinite(v) and v > 0:
                         f_ids.append(f"A{a}")
-                        t_ids.append(f"T{t}P{k + 1}")
+                        t_ids.append(f"T{t}@P{k + 1}")
                         r.append(v)
     return RangeData.from_rows(f_ids, t_ids, r, source=str(folder(realdata)))
 
@@ -84,5 +84,5 @@ def tag_truth_xy() -> dict[str, np.ndarray]:
         c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
         rot = np.array([[c, -s], [s, c]])
         for t in range(3):
-            out[f"T{t}P{k + 1}"] = np.array([x, y]) + rot @ LEVER_M[t, :2]
+            out[f"T{t}@P{k + 1}"] = np.array([x, y]) + rot @ LEVER_M[t, :2]
     return out
