@@ -101,12 +101,16 @@ def real_data() -> None:
              ("+ heights of the other 4", lias.survey(heights_too=True), False),
              ("+ heights, common offset", lias.survey(heights_too=True), True),
              ("+ heights + tag heights 0.97+-0.05, offset",
-              with_tags(lias.survey(heights_too=True)), True)]
+              with_tags(lias.survey(heights_too=True)), True),
+             ("4 corners, --device-offsets", lias.survey(), "dev"),
+             ("+ heights, --device-offsets", lias.survey(heights_too=True), "dev")]
     print(f"  {'survey / model':44s}{'xy err A1 A3 A5 A7 [m]':>26}{'z err [m]':>26}"
           f"{'in 3sig':>8}{'offset [m]':>16}")
     truth_xy = lias.tag_truth_xy()
     for name, sv, off in cases:
-        res = solve_topology(rd, sv, SolveOptions(range_offset=off))
+        dev = off == "dev"
+        res = solve_topology(rd, sv, SolveOptions(range_offset=bool(off) and not dev,
+                                                  device_offsets=dev))
         errs, inside = [], 0
         for a in (1, 3, 5, 7):
             e = res.position(f"A{a}") - lias.ANCHORS_M[a]
@@ -116,6 +120,9 @@ def real_data() -> None:
         xy = " ".join(f"{v:.3f}" for v in np.linalg.norm(errs[:, :2], axis=1))
         z = " ".join(f"{v:+.2f}" for v in errs[:, 2])
         o = f"{res.range_offset_m:+.3f}+-{res.range_offset_std_m:.3f}" if off else "-"
+        if dev:  # the mean link offset (o_i + o_j over the links), the README's +0.18 m
+            est = res.device_offsets
+            o = f"{est.mean_link_offset_m:+.3f}+-{est.mean_link_offset_std_m:.3f}"
         print(f"  {name:44s}{xy:>26}{z:>26}{inside:>6}/4{o:>16}")
         if name == "4 corners":
             base = res
@@ -126,6 +133,10 @@ def real_data() -> None:
     worst = max(np.linalg.norm(base.position(f"A{a}")[:2] - lias.ANCHORS_M[a, :2])
                 for a in (1, 3, 5, 7))
     check("LIAS free anchors within 0.3 m horizontally (4 corners)", worst < 0.3, f"{worst:.3f} m")
+    print("  (--device-offsets: the mean link offset should be the README's +0.18 m; with the "
+          "corners only the\n   offsets trade with the free anchors' heights, with heights "
+          "surveyed the per-device deviations\n   take part of it: issue 9's target is open, "
+          "see docs/system-calibration.md)")
 
 
 def _naive_inputs(sc):
