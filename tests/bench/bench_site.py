@@ -145,7 +145,7 @@ def main() -> int:
           f"{100 * d['coverage']:.1f} %", gating=False)
     check("no mirrored solution", all(r["mirrored"] == 0 for r in rows.values()),
           f"{sum(r['mirrored'] for r in rows.values())} mirrored", gating=False)
-    # regression guards of what is reached (measured 2.23 x and 76 % on 100 seeds)
+    # regression guards of what is reached (1.94 x and 75.6 % on 100 seeds)
     check("default xy RMSE within 2.5 x the good-links solve (no regression)",
           d["rmse_xy_m"] <= 2.5 * d["rmse_xy_good_m"],
           f"{d['rmse_xy_m'] / d['rmse_xy_good_m']:.2f} x")
