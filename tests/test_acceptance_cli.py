@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -80,7 +81,9 @@ def test_a_one_cell_typo_exits_1_naming_the_row(tmp_path):
     assert proc.returncode == 1, proc.stderr[-2000:]
     last = proc.stderr.strip().splitlines()[-1]
     assert "row 3 (line 4) (A3), column 'y': surveyed 4.600" in last
-    assert "the ranges put it at 14.6" in last  # the site's true y
+    # the site's true y, as the ranges place it (a few mm of range noise either way)
+    m = re.search(r"the ranges put it at (-?[\d.]+)", last)
+    assert m and abs(float(m.group(1)) - 14.6) < 0.02, last
     assert "A1" not in last and "A2" not in last and "A4" not in last
 
 
