@@ -55,6 +55,7 @@ class CommissionOptions:
     sigma_uwb_m: float | None = None
     max_sigma3_m: float | None = None
     heatmap_step_m: float | None = None
+    device_offsets: bool = False                      # one range offset per device
     #: Seconds (host) to wait for a pair's or a stop's data before giving up.
     timeout_s: float = 60.0
     tag_height: tuple[float, float] | None = None     # (m, std m): the tag on a tripod
@@ -135,7 +136,8 @@ class _Run:
                                 write_devices=opts.write_devices,
                                 reference_clock=opts.reference_clock,
                                 sigma_uwb_m=opts.sigma_uwb_m, heatmap_step_m=opts.heatmap_step_m,
-                                tag_height=opts.tag_height),
+                                tag_height=opts.tag_height,
+                                device_offsets=opts.device_offsets),
             avoid=self.sim.nlos_pairs())
         step = ConnectStep(ctx, order=[d.id for d in self.site.devices])
         step.start(0.0)

@@ -223,7 +223,8 @@ class ProceduralRun:
         # acceptance gate: the survey against the ranges' own shape (app.workflow.accept)
         acc = accept.solve_and_accept(self.ranges, self.check.survey, sigma_uwb_m=sigma,
                                       progress=lambda f, t: say(0.8 + 0.1 * f, f"solve: {t}"),
-                                      should_stop=self.stop, tag_height=opts.tag_height)
+                                      should_stop=self.stop, tag_height=opts.tag_height,
+                                      device_offsets=opts.device_offsets)
         s.acceptance = self.report.acceptance = acc.acceptance
         res = acc.aligned
         for note in acc.acceptance.notes:

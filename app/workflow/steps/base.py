@@ -104,6 +104,8 @@ class StepOptions:
     heatmap_step_m: float | None = None
     #: (height [m], std [m]) of every tag stop in the survey frame (the tag on a tripod).
     tag_height: tuple[float, float] | None = None
+    #: One range offset per device estimated with the positions (app.core.device_offsets).
+    device_offsets: bool = False
 
 
 @dataclass

@@ -38,8 +38,8 @@ class SolveOutcome:
 
 
 def solve_task(ex, cals, shape, anchors, tags, survey, *, sigma_uwb_m: float | None = None,
-               heatmap_step_m: float | None = None, tag_height=None, progress=None,
-               should_stop=None) -> SolveOutcome:
+               heatmap_step_m: float | None = None, tag_height=None, device_offsets=False,
+               progress=None, should_stop=None) -> SolveOutcome:
     """Ranges from the snapshot, the solve, and (with a survey) the acceptance gate and the
     heatmap.
 
@@ -54,7 +54,8 @@ def solve_task(ex, cals, shape, anchors, tags, survey, *, sigma_uwb_m: float | N
         res = solver.solve(data, None, sigma_uwb_m=sig, progress=progress, should_stop=should_stop)
     else:
         acc = accept.solve_and_accept(data, survey, sigma_uwb_m=sig, progress=progress,
-                                      should_stop=should_stop, tag_height=tag_height)
+                                      should_stop=should_stop, tag_height=tag_height,
+                                      device_offsets=device_offsets)
         if acc.aligned is None:
             raise QualityError(accept.summary(acc.acceptance))
         res, verdict = acc.aligned, acc.acceptance
@@ -108,6 +109,7 @@ class SolveStep(Step):
                     {"sigma_uwb_m": ctx.options.sigma_uwb_m,
                      "heatmap_step_m": ctx.options.heatmap_step_m,
                      "tag_height": ctx.options.tag_height,
+                     "device_offsets": ctx.options.device_offsets,
                      "progress": None, "should_stop": None})
 
     def start(self, now: float) -> None:
