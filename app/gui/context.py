@@ -64,7 +64,9 @@ class Commissioning(QObject):
         self.stop_seconds = stop_seconds
         self.sim: SimulatedSite | None = None
         self.hub = LinkHub(self)
-        self.hub.device_rate = speed if site_path else 1.0  # simulated devices run at this speed
+        # simulated devices: the rate is estimated from their heartbeats (a given speed is not
+        # what a loaded simulator achieves); real devices run at 1
+        self.hub.device_rate = None if site_path else 1.0
         self.hub.identified.connect(self._on_identified)
         self.hub.exchanges_received.connect(self._on_batch)
         self.hub.link_lost.connect(lambda d: self._on_link(d, False))

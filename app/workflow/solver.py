@@ -11,6 +11,7 @@ heatmap, result JSON) and writes its files. Keep every such call here.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
