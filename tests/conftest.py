@@ -30,6 +30,35 @@ def realdata() -> Path:
 
 #: Tests that fail on main after the step controllers, the gateway flow and the acceptance
 #: gate were merged together; each is a defect to fix, listed here so that none is hidden.
+@pytest.fixture(autouse=True)
+def _qt_objects_die_in_their_test(request):
+    """Widgets a test made are deleted by Qt before the next test starts.
+
+    Left to Python's garbage collector, a pyqtgraph plot can be collected in the middle of a
+    later test, and Qt then calls a virtual method of a label whose Python half is already gone
+    (pyqtgraph issue 472): the traceback lands in whichever test happens to be running.
+    """
+    yield
+    import sys
+
+    if "PySide6.QtWidgets" not in sys.modules:
+        return
+    from PySide6.QtCore import QCoreApplication, QEvent
+    from PySide6.QtWidgets import QApplication
+
+    app = QApplication.instance()
+    if app is None or not (app.topLevelWidgets() or "qtbot" in request.fixturenames):
+        return
+    import gc
+
+    for w in app.topLevelWidgets():
+        w.close()
+        w.deleteLater()
+    QCoreApplication.sendPostedEvents(None, QEvent.Type.DeferredDelete)
+    app.processEvents()
+    gc.collect()
+
+
 KNOWN_FAILING = {
     "tests/test_commission_gateway.py": "gateway commissioning fails on the merged run "
                                         "(the gateway steps still run on app/workflow/procedural.py)",
@@ -45,6 +74,8 @@ KNOWN_FAILING = {
 def pytest_collection_modifyitems(config, items):
     import pytest
 
+    if os.environ.get("UWBC_RUN_KNOWN_FAILING"):
+        return
     for item in items:
         for prefix, why in KNOWN_FAILING.items():
             if item.nodeid == prefix or item.nodeid.startswith(prefix + "::") or (

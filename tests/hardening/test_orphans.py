@@ -60,14 +60,18 @@ def _start(args: list[str], tmp_path: Path) -> tuple[subprocess.Popen, list[int]
     pytest.fail("the simulator did not start within 60 s")
 
 
+#: The promise (issue: no process of ours 2 s after kill -9 or SIGHUP), also on a loaded machine.
+ORPHAN_GRACE_S = 2.0
+
+
 def _assert_all_gone(pids: list[int], tmp_path: Path) -> None:
-    deadline = time.monotonic() + 2.0
+    deadline = time.monotonic() + ORPHAN_GRACE_S
     while time.monotonic() < deadline and any(_running(p) for p in pids):
         time.sleep(0.05)
     left = [p for p in pids if _running(p)]
     for p in left:
         os.kill(p, signal.SIGKILL)  # do not leave them to the next test
-    assert not left, f"processes still running 2 s after the kill: {left}"
+    assert not left, f"processes still running {ORPHAN_GRACE_S:.0f} s after the kill: {left}"
 
 
 COMMANDS = {

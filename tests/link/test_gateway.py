@@ -11,6 +11,7 @@ import csv
 import json
 import math
 import queue
+import time
 from collections import defaultdict
 
 import numpy as np
@@ -157,7 +158,9 @@ def test_an_anchor_in_monitor_mode_is_a_gateway(tmp_path):
             finals = []
 
             def drain():
-                while True:
+                # bounded: a fast simulator can keep the queue from ever running empty
+                stop = time.monotonic() + 0.5
+                while time.monotonic() < stop:
                     try:
                         it = q.get(timeout=0.05)
                     except queue.Empty:
@@ -168,8 +171,9 @@ def test_an_anchor_in_monitor_mode_is_a_gateway(tmp_path):
             drain()
             assert not finals  # an anchor reports only its own exchanges by default
             dev.set_monitor(P.Monitor.FINALS)
-            end = sim.sim_time() + 3.0
+            end, wall_end = sim.sim_time() + 3.0, time.monotonic() + 60.0
             while sim.sim_time() < end:
+                assert time.monotonic() < wall_end, "the simulated clock stopped"
                 drain()
             assert sim.call({"cmd": "truth"})["site"]["devices"][0]["monitor"] == 1
             dev.identify(4)

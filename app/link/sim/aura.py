@@ -85,10 +85,18 @@ class Network:
     def _push(self, t: float, kind: int, i: int) -> None:
         heapq.heappush(self._heap, (t, kind, i))
 
-    def advance(self, until: float) -> None:
-        """Run every scheduled activity up to true time ``until`` [s]."""
+    def advance(self, until: float, should_stop=None) -> None:
+        """Run every scheduled activity up to true time ``until`` [s].
+
+        ``should_stop`` (a callable) is asked every few hundred activities: a simulator far
+        behind real time on a loaded machine still stops promptly when told to.
+        """
         heap = self._heap
+        n = 0
         while heap and heap[0][0] <= until:
+            n += 1
+            if should_stop is not None and n % 256 == 0 and should_stop():
+                return
             t, kind, i = heapq.heappop(heap)
             self.now = t
             fw = self.devices[i]

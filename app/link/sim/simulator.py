@@ -195,7 +195,9 @@ class Simulator(InstallerCommands):
         now = self.sim_time()
         net = self.network
         net.reboot_due(now)
-        net.advance(now)
+        net.advance(now, self._stop.is_set)
+        if self._stop.is_set():
+            return
         self.relay.service(now)
         for dev_id, port in self.ports.items():
             for msg_type, payload in port.service(now):

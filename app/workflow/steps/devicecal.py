@@ -21,6 +21,7 @@ import numpy as np
 from app.core.flow import PageId
 from app.errors import CalibrationError
 from app.workflow import devicecal as dc
+from app.workflow import exports
 from app.workflow.steps.base import HandsRequest, Step, Task
 
 #: Fewer exchanges than this at the timeout fail the pair.
@@ -96,6 +97,8 @@ class DeviceCalStep(Step):
             self.pairs = []
             self.fail(f"cannot plan the pairs: {exc}")
             return
+        if not self.pairs:
+            self.say(exports.pairs_note(self.pairs), "warning")
         done = {(p.a, p.b): p for p in (prog.pairs() if prog is not None else [])}
         if not self.recorded and done:
             self.recorded = [done[p] for p in self.pairs if p in done]
