@@ -244,8 +244,8 @@ class GatewayRun(_Run):
             self.say(-1, f"{c.id:<6} hw delay {c.delay_ns:+.3f} +- {c.std_ns:.3f} ns ({c.source})")
         self.say(0.37, f"device calibration stored in the database ({n} records)")
 
-    def solve_and_export(self, renderer) -> None:
-        super().solve_and_export(renderer)
+    def solve_and_export(self, renderer, reporter=None) -> None:
+        super().solve_and_export(renderer, reporter)
         self.write_over_air()
 
     def write_over_air(self) -> None:
