@@ -127,25 +127,13 @@ class _Run:
         ports = self.sim.start()
         self.say(0.02, f"identifying {len(ports)} USB devices")
         idents = identify(list(ports.values()))
-        self.ctx = ctx = StepContext(
-            session=s, flow=self.flow, store=self.store, station=None, progress=prog,
-            options=StepOptions(pair_exchanges=opts.pair_exchanges,
-                                min_ranges_per_link=opts.min_ranges_per_link,
-                                stop_dwell_s=opts.stop_seconds / opts.speed,
-                                timeout_s=opts.timeout_s, recalibrate=opts.recalibrate,
-                                write_devices=opts.write_devices,
-                                reference_clock=opts.reference_clock,
-                                sigma_uwb_m=opts.sigma_uwb_m, heatmap_step_m=opts.heatmap_step_m,
-                                tag_height=opts.tag_height,
-                                device_offsets=opts.device_offsets),
-            avoid=self.sim.nlos_pairs())
+        self.ctx = ctx = self.new_context()
         step = ConnectStep(ctx, order=[d.id for d in self.site.devices])
         step.start(0.0)
         step.identified(idents, use_database=not opts.recalibrate)
         if not step.same_devices_as_before():
             self.say(0.02, "other devices answer than when the run began: starting again")
-            self.progress = prog = ctx.progress = RunProgress.open(
-                self.store, "commission", self.site.name, str(self.out.resolve()), fresh=True)
+            self.progress = prog = ctx.progress = self.fresh_progress()
             step.identified([], use_database=not opts.recalibrate)
         ok = step.accept()
         for m in step.take_messages():
@@ -156,12 +144,7 @@ class _Run:
             self.say(-1, f"{d.id:<6} {d.role:<8} EUI {d.eui64}  {d.board}  {d.firmware}  {d.uwb_config}"
                      + ("  (calibrated before)" if d.known_delay else ""))
         assert ok
-        sid = self.store.begin_session(kind="commission", site=self.site.name,
-                                       meta={"devices": {d.id: d.eui64 for d in s.devices},
-                                             "simulated": True, "speed": opts.speed,
-                                             "run": prog.run_id, "resumed": prog.resumed})
-        self.report.session_id = ctx.store_session = sid
-        self.writer = self.store.journal(sid)
+        self.begin_session({})
         ranging = {d.id: d.port for d in s.devices if d.ranges}
 
         def on_link(dev: str, up: bool) -> None:
@@ -173,6 +156,38 @@ class _Run:
                                device_rate=opts.speed)
         self.station.start()
         ctx.station = self.station
+
+    def new_context(self) -> StepContext:
+        """The steps' shared context for this run's options (no station yet)."""
+        opts = self.opts
+        return StepContext(
+            session=self.session, flow=self.flow, store=self.store, station=None,
+            progress=self.progress,
+            options=StepOptions(pair_exchanges=opts.pair_exchanges,
+                                min_ranges_per_link=opts.min_ranges_per_link,
+                                stop_dwell_s=opts.stop_seconds / opts.speed,
+                                timeout_s=opts.timeout_s, recalibrate=opts.recalibrate,
+                                write_devices=opts.write_devices,
+                                reference_clock=opts.reference_clock,
+                                sigma_uwb_m=opts.sigma_uwb_m, heatmap_step_m=opts.heatmap_step_m,
+                                tag_height=opts.tag_height,
+                                device_offsets=opts.device_offsets),
+            avoid=self.sim.nlos_pairs())
+
+    def fresh_progress(self) -> RunProgress:
+        """A new resume record (the one found belongs to other devices)."""
+        return RunProgress.open(self.store, "commission", self.site.name, str(self.out.resolve()),
+                                fresh=True)
+
+    def begin_session(self, meta: dict) -> None:
+        """The database session of this run, and its journal."""
+        s, prog = self.session, self.progress
+        sid = self.store.begin_session(kind="commission", site=self.site.name,
+                                       meta={"devices": {d.id: d.eui64 for d in s.devices},
+                                             "simulated": True, "speed": self.opts.speed,
+                                             "run": prog.run_id, "resumed": prog.resumed, **meta})
+        self.report.session_id = self.ctx.store_session = sid
+        self.writer = self.store.journal(sid)
 
     def port_ids(self) -> list[str]:
         """Devices whose own reports arrive on the station's ports."""

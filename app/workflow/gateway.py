@@ -9,10 +9,16 @@ anchors are mounted out of reach of a cable:
 * device calibration: each hardware-delay pair stands on tripods with only its two devices
   switched on; the gateway's overheard Finals (or the report of the one device on USB)
   give the ranges (eq. 7 with the responder's clock factor, as accurate as eq. 2);
+  :class:`GatewayStation` is the step controllers' station: it switches the radio-only
+  devices on and off through the technician's hands, and its collector counts the relayed
+  clock-corrected ranges;
 * topology: every device mounted and switched on, all ranges through the gateway; tag stops
   are assigned by when the device measured each range (app/link/devtime.py), so reports a
   gateway buffered while its cable was out land in the stop where they were measured, and
   the outage is reported.
+
+The steps are the same step controllers (app.workflow.steps) as for a site on USB; only the
+station and the connect step differ.
 """
 
 from __future__ import annotations
@@ -23,15 +29,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from app.core.flow import PageId
 from app.errors import InputError, LinkError
 from app.link import protocol as P
 from app.workflow import devicecal as dc
 from app.workflow.bench import run_bench
 from app.workflow.collect import Collector, Exchanges
-from app.workflow.procedural import ProceduralRun as _Run
-from app.workflow.procedural import _median, _require
-from app.core.flow import PageId
-from app.workflow.station import Station, identify, remember_devices, statuses
+from app.workflow.commission import _require, _Run
+from app.workflow.station import Station, identify
+from app.workflow.steps import ConnectStep
 
 log = logging.getLogger(__name__)
 
@@ -99,11 +105,94 @@ class OutageLog:
                 o.lost_events = self.station.lost - o.lost_events_before
 
 
+class RelayedCollector(Collector):
+    """A collector whose snapshots count the relayed clock-corrected ranges (:func:`with_relayed`)."""
+
+    _relayed: tuple | None = None
+
+    def snapshot(self) -> Exchanges:
+        base = super().snapshot()
+        cached = self._relayed
+        if cached is None or cached[0] is not base:
+            cached = self._relayed = (base, with_relayed(base))
+        return cached[1]
+
+
+class GatewayStation(Station):
+    """The station of a gateway site: records from the USB ports (the gateway among them);
+    the radio-only devices are switched on and off by the technician (``power(id, on)``).
+
+    The first time a pair is switched on, the gateway must relay a range within
+    :data:`HEAR_WITHIN_S` device seconds, or one clear LinkError says so.
+    """
+
+    def __init__(self, ports, journal, collector, *, ranging: list[str], power,
+                 gateways: list[str], speed: float = 1.0, should_stop=None, **kw) -> None:
+        super().__init__(ports, journal, collector, **kw)
+        self.radio = [d for d in ranging if d not in self.ports]
+        self.ranging_usb = [d for d in ranging if d in self.ports]
+        self._usb_on = set(self.ranging_usb)
+        self.power = power
+        self.gateways = list(gateways)
+        self.speed = float(speed)
+        self.should_stop = should_stop
+        self._radio_on: set[str] = set()  # still in their boxes
+        self.heard_checked = False
+        self.config_key = ""
+
+    def set_ranging(self, active) -> None:
+        want = set(self.ranging_usb) | set(self.radio) if active is None else set(active)
+        for dev in self.ranging_usb:  # a listener on USB never ranges: not commanded
+            on = dev in want
+            if on != (dev in self._usb_on):
+                c = self.client(dev)
+                c.start_ranging() if on else c.stop_ranging()
+        self._usb_on = want & set(self.ranging_usb)
+        for dev in self.radio:
+            on = dev in want
+            if on != (dev in self._radio_on):
+                self.power(dev, on)
+        self._radio_on = want & set(self.radio)
+        if active is not None and len(want) == 2 and not self.heard_checked:
+            self.heard_checked = True
+            self._check_gateway_hears(*sorted(want))
+
+    def new_phase(self) -> Collector:
+        old = self.collector
+        self.set_collector(RelayedCollector(old.usb, old.tags, settle_s=old.settle_s))
+        return self.collector
+
+    def write_calibration(self, device_id: str, record) -> None:
+        if device_id in self.ports:
+            super().write_calibration(device_id, record)
+        # a radio-only device gets its record over the air after the solve
+
+    def relayed(self) -> int:
+        """Ranges the gateways relayed so far."""
+        st = self.recorder.state
+        return sum(st[self.ports[g]].overheard for g in self.gateways)
+
+    def _check_gateway_hears(self, a: str, b: str, device_s: float = HEAR_WITHIN_S) -> None:
+        """One clear message, early, when the gateway hears nobody."""
+        n0 = self.relayed()
+        if not self.run_until(lambda: self.relayed() > n0, device_s / self.speed, self.should_stop):
+            if self.should_stop is not None and self.should_stop():
+                raise KeyboardInterrupt
+            gw = ", ".join(self.gateways)
+            raise LinkError(f"{gw} hears no ranging device: nothing relayed over the air in "
+                            f"{device_s:g} s with {a} and {b} switched on; put the gateway within "
+                            f"radio range of the anchors (and check it uses the site's UWB "
+                            f"configuration {self.config_key}), then start again")
+
+
 class GatewayRun(_Run):
     """The commissioning of a site whose anchors and tag are radio-only (see module doc)."""
 
     def connect(self) -> None:
-        s, opts, site = self.session, self.opts, self.site
+        s, opts, site, prog = self.session, self.opts, self.site, self.progress
+        if prog.resumed:
+            self.say(0.0, f"resuming the commissioning of {site.name} in {self.out} "
+                     f"({prog.summary()}); --restart starts again")
         self.say(0.0, f"starting the simulated site {site.name} (speed {opts.speed:g}x)")
         ports = self.sim.start()
         radio = radio_only(site)
@@ -122,27 +211,27 @@ class GatewayRun(_Run):
             [(d, site.device(d).role) for d in radio], site.uwb,
             plug=self._bench_plug, unplug=self._bench_unplug,
             store=None if opts.recalibrate else self.store, say=lambda t: self.say(-1, t))
-        all_ids = idents + [b.identity for b in benched]
-        s.devices = statuses(all_ids, None if opts.recalibrate else self.store)
-        verdict = self.flow.check(PageId.CONNECT, s)
-        _require(verdict, "the devices cannot be commissioned")
-        self.report.warnings += list(verdict.warnings)
-        remember_devices(self.store, all_ids)
+        self.ctx = ctx = self.new_context()
+        step = ConnectStep(ctx, order=[d.id for d in site.devices])
+        step.start(0.0)
+        step.identified(idents + [b.identity for b in benched], use_database=not opts.recalibrate)
+        if not step.same_devices_as_before():
+            self.say(0.02, "other devices answer than when the run began: starting again")
+            self.progress = ctx.progress = self.fresh_progress()
+            step.identified([], use_database=not opts.recalibrate)
+        ok = step.accept()
+        for m in step.take_messages():
+            if m.level == "warning":
+                self.report.warnings.append(m.text)
+        _require(self.flow.check(PageId.CONNECT, s), "the devices cannot be commissioned")
+        assert ok
         for d in s.devices:
             if d.port and not d.port.startswith("bench:"):
                 self.say(-1, f"{d.id:<6} {d.role:<8} EUI {d.eui64}  {d.board}  {d.firmware}  USB")
-        self.config = idents[0].info.config
-        self.cfg_key = s.devices[0].uwb_config
-        self.ranging = {d.id: d for d in s.devices if d.ranges}
         self.on_port = {i.id: i.port for i in idents}
-        self.addr = {i.id: i.info.short_addr for i in all_ids}
-        sid = self.store.begin_session(kind="commission", site=site.name,
-                                       meta={"devices": {d.id: d.eui64 for d in s.devices},
-                                             "gateway": [g.id for g in gateways],
-                                             "simulated": True, "speed": opts.speed})
-        self.report.session_id = sid
-        self.writer = self.store.journal(sid)
-        self.data = Collector(self.port_ids(), self.tags)
+        self.addr = {i.id: i.info.short_addr for i in idents + [b.identity for b in benched]}
+        self.gateways = [g.id for g in gateways]
+        self.begin_session({"gateway": self.gateways})
         self.outages = OutageLog()
 
         def on_link(dev: str, up: bool) -> None:
@@ -152,17 +241,19 @@ class GatewayRun(_Run):
             if o is not None:
                 self.say(-1, o.text(opts.speed))
 
-        self.station = Station(dict(self.on_port), self.writer, self.data, on_link=on_link,
-                               device_rate=opts.speed)
+        self.station = GatewayStation(
+            dict(self.on_port), self.writer, RelayedCollector(self.port_ids(), ctx.tags),
+            ranging=[d.id for d in s.devices if d.ranges],
+            power=lambda dev, on: self.sim.request("power", id=dev, on=on),
+            gateways=self.gateways, speed=opts.speed, should_stop=self.stop,
+            on_link=on_link, device_rate=opts.speed)
+        self.station.config_key = ctx.uwb_config
         self.outages.station = self.station
         self.station.start()
-        for g in gateways:  # the Finals carry every range: report those (gateway mode)
-            if g.role == "listener":
-                self.station.client(g.id).set_monitor(P.Monitor.FINALS)
-            else:
-                self.station.client(g.id).set_monitor(P.Monitor.FINALS)
-        self.gateways = [g.id for g in gateways]
-        self.ranging_now = {d for d in self.ranging if d in self.on_port}
+        for g in self.gateways:  # the Finals carry every range: report those (gateway mode)
+            self.station.client(g).set_monitor(P.Monitor.FINALS)
+        # the devices on USB other than the gateway range until the first pair is set up
+        ctx.station = self.station
 
     def port_ids(self) -> list[str]:
         return list(self.on_port)
@@ -175,85 +266,29 @@ class GatewayRun(_Run):
         self.sim.request("bench", id=dev, plug=False)
         self.sim.request("power", id=dev, on=False)
 
-    def set_ranging(self, active: set[str]) -> None:
-        """Only ``active`` devices range: the ones on USB by command, the radio-only ones
-        switched on or off by the technician."""
-        for dev in self.ranging:
-            on = dev in active
-            if on == (dev in self.ranging_now):
-                continue
-            if dev in self.on_port:
-                c = self.station.client(dev)
-                c.start_ranging() if on else c.stop_ranging()
-            else:
-                self.sim.request("power", id=dev, on=on)
-        self.ranging_now = set(active)
-
     def calibrate(self) -> None:
-        s, opts, st, store = self.session, self.opts, self.station, self.store
-        self.shape = store.default_bias(self.cfg_key)
-        known = {}
-        for d in self.ranging.values():
-            if d.known_delay:
-                cal = store.current_calibration(d.eui64, self.cfg_key)
-                known[d.id] = (cal.hw_delay.delay_ns, cal.hw_delay.std_ns or float("nan"))
-        if known:
-            self.say(0.05, f"{', '.join(sorted(known))}: hardware delay known from the database "
-                     f"for {self.cfg_key}; not calibrated again (--recalibrate to redo)")
-        distance = dc.suggested_pair_distance_m(self.config.prf_mhz, self.config.tx_power_db)
-        pairs = dc.plan_pairs(list(self.ranging), list(known), avoid=self.sim.nlos_pairs())
-        recs = []
-        for k, (a, b) in enumerate(pairs):
-            if self.stop():
-                raise KeyboardInterrupt
-            self.say(0.05 + 0.3 * k / max(1, len(pairs)),
-                     f"device calibration: pair {k + 1}/{len(pairs)}: {b} placed {distance:g} m from "
-                     f"{a}, only these two switched on")
-            self.set_ranging({a, b})
-            self.sim.place_pair(a, b, distance)
-            if k == 0:
-                self._check_gateway_hears(a, b)
-            since = time.monotonic() + self.data.settle_s
-            true_m = self.sim.laser(a, b)
-            done = st.run_until(lambda: dc.pair_count(with_relayed(self.data.snapshot()), a, b, since,
-                                                      true_m) >= opts.pair_exchanges,
-                                opts.timeout_s, self.stop)
-            rec = dc.pair_recording(with_relayed(self.data.snapshot()), a, b, true_m, since)
-            self.sim.mount(b)
-            if not done and rec.n < 5:
-                raise LinkError(f"pair {a}-{b}: only {rec.n} exchanges in {opts.timeout_s:g} s "
-                                f"reached the laptop; is the gateway ({', '.join(self.gateways)}) "
-                                "within radio range of both, and both switched on?")
-            ok, msg = dc.regime_message(rec, self.config.prf_mhz)
-            if not ok:
-                self.report.warnings.append(msg)
-            self.say(-1, f"{a}-{b}: laser {true_m:.3f} m, {rec.n} exchanges, median "
-                     f"{_median(rec.measured_m):.3f} m at {_median(rec.rssi_dbm):.1f} dBm")
-            recs.append(rec)
-        self.say(0.36, "every device mounted at its place and switched on")
-        self.set_ranging(set(self.ranging))
-        result = dc.estimate(recs, self.shape, {d: v[0] for d, v in known.items()}) if recs else None
-        if result is not None:
-            self.report.warnings += list(result.warnings)
-        self.report.delays, self.report.pairs = result, recs
-        s.calibrations = dc.calibrations(s.devices, result, known, {}, "")
-        _require(self.flow.check(PageId.DEVICE_CAL, s), "device calibration")
-        n = dc.save(store, s.devices, s.calibrations, {}, clock_kind="", clock_reference="",
-                    site=self.site.name, session=self.report.session_id)
-        for c in s.calibrations.values():
-            self.say(-1, f"{c.id:<6} hw delay {c.delay_ns:+.3f} +- {c.std_ns:.3f} ns ({c.source})")
-        self.say(0.37, f"device calibration stored in the database ({n} records)")
+        super().calibrate()
+        self.say(0.37, "every device mounted at its place and switched on")
+
+    def topology(self) -> None:
+        super().topology()
+        self.outages.settle()
+        for o in self.outages.outages:
+            self.report.warnings.append(o.text(self.opts.speed))
 
     def solve_and_export(self, renderer, reporter=None) -> None:
         super().solve_and_export(renderer, reporter)
-        self.write_over_air()
+        if self.report.acceptance is None or self.report.acceptance.ok:
+            self.write_over_air()
 
     def write_over_air(self) -> None:
         """Every radio-only device gets its position (anchors) and calibration record through
         the gateway, read back and compared; one line per device, failures named."""
+        from app.core.tables import write_csv
         from app.workflow.ota import Target, write_devices
 
-        res, s = self.report.result, self.session
+        res, s, ctx = self.report.result, self.session, self.ctx
+        cfg = ctx.radio
         pos = {d: tuple(float(v) for v in res.positions_m[k]) for k, d in enumerate(res.ids)
                if res.roles[k] == "anchor"}
         targets = []
@@ -261,7 +296,7 @@ class GatewayRun(_Run):
             if d.id in self.on_port or not d.ranges or d.id not in self.addr:
                 continue
             cal = s.calibrations.get(d.id)
-            rec = (dc.device_record(cal, self.config.channel, self.config.prf_mhz, self.shape)
+            rec = (dc.device_record(cal, cfg.channel, cfg.prf_mhz, ctx.bias_shape())
                    if cal is not None and cal.delay_ns is not None else None)
             targets.append(Target(d.id, self.addr[d.id], pos.get(d.id), rec))
         gw = self.gateways[0]
@@ -275,33 +310,9 @@ class GatewayRun(_Run):
             self.report.warnings.append(f"over the air: {w.message}; write it again when the device "
                                         "is reachable (or plug it in)")
         path = self.out / "over_air.csv"
-        from app.core.tables import write_csv
-
         write_csv(path, ["device", "ok", "rounds", "retries", "message"],
                   ([w.id, int(w.ok), w.rounds, w.retries, w.message] for w in results))
         self.report.files["over_air"] = path
         self.say(0.99, f"over the air: {len(results) - len(failed)} of {len(results)} device(s) "
                  "hold their position and calibration (read back equal)"
                  + (f"; FAILED: {', '.join(w.id for w in failed)}" if failed else ""))
-
-    def relayed(self) -> int:
-        """Ranges the gateways relayed so far."""
-        st = self.station.recorder.state
-        return sum(st[self.on_port[g]].overheard for g in self.gateways)
-
-    def _check_gateway_hears(self, a: str, b: str, device_s: float = HEAR_WITHIN_S) -> None:
-        """One clear message, early, when the gateway hears nobody."""
-        n0 = self.relayed()
-        heard = self.station.run_until(lambda: self.relayed() > n0, device_s / self.opts.speed, self.stop)
-        if not heard:
-            gw = ", ".join(self.gateways)
-            raise LinkError(f"{gw} hears no ranging device: nothing relayed over the air in "
-                            f"{device_s:g} s with {a} and {b} switched on; put the gateway within "
-                            f"radio range of the anchors (and check it uses the site's UWB "
-                            f"configuration {self.cfg_key}), then start again")
-
-    def clocks(self, ex) -> None:
-        super().clocks(with_relayed(ex))
-        self.outages.settle()
-        for o in self.outages.outages:
-            self.report.warnings.append(o.text(self.opts.speed))
