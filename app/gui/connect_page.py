@@ -106,8 +106,14 @@ class ConnectPage(FlowPage):
 
     def _simulator_ready(self) -> None:
         ports = self.ctx.sim.ports
-        self.ports_label.setText(f"Simulated site: {len(ports)} devices on pseudo-terminals "
-                                 f"({', '.join(ports)}).")
+        n = len(ports)
+        text = (f"Simulated site: {n} device{'s' if n != 1 else ''} on USB (pseudo-terminals: "
+                f"{', '.join(ports)}).")
+        radio = self.ctx.radio_only
+        if radio:
+            text += (f" {len(radio)} radio-only device{'s' if len(radio) != 1 else ''} went "
+                     "through the bench one at a time and are heard through the gateway.")
+        self.ports_label.setText(text)
         self._asked = True
         self.ctx.connect_ports(ports.values())
 
@@ -139,8 +145,9 @@ class ConnectPage(FlowPage):
         for r, d in enumerate(devs):
             known = ("hardware delay known" if d.known_delay else "new device") if d.ranges else \
                 "listens only: nothing to calibrate"
-            cells = (d.id, d.role, d.eui64, d.board, d.firmware, d.uwb_config, d.port,
-                     "connected" if d.connected else "LOST", known)
+            radio = d.port.startswith("bench:")
+            link = "over the air" if radio else ("connected" if d.connected else "LOST")
+            cells = (d.id, d.role, d.eui64, d.board, d.firmware, d.uwb_config, d.port, link, known)
             for c, text in enumerate(cells):
                 item = self.table.item(r, c)
                 if item is None:

@@ -25,6 +25,7 @@ from app.gui.background import BackgroundRunner
 from app.gui.workers import LinkHub
 from app.workflow import devicecal as dc
 from app.workflow.collect import Collector
+from app.workflow.gateway import RelayedCollector, radio_only
 from app.workflow.simsite import SimulatedSite
 from app.workflow.station import config_key
 from app.workflow.steps import (ConnectStep, RunProgress, SolveOutcome, StepContext, StepOptions,
@@ -49,6 +50,8 @@ class Commissioning(QObject):
     calibration_changed = Signal()
     result_changed = Signal(bool)  # surveyed
     simulator_ready = Signal()
+    #: The positions and calibrations written over the air (a gateway site), after the export.
+    over_air_done = Signal()
 
     def __init__(self, site_path: str | None, store, parent=None, *, speed: float = 1.0,
                  stop_seconds: float = 3.0) -> None:
@@ -64,9 +67,18 @@ class Commissioning(QObject):
         self.stop_seconds = stop_seconds
         self.sim: SimulatedSite | None = None
         self.hub = LinkHub(self)
-        # simulated devices: the rate is estimated from their heartbeats (a given speed is not
-        # what a loaded simulator achieves); real devices run at 1
-        self.hub.device_rate = None if site_path else 1.0
+        # device seconds per host second: the simulation's speed (its clock is the host's
+        # times the speed), 1 for real devices; the same as ``uwbc commission``
+        self.hub.device_rate = speed if site_path else 1.0
+        #: Radio-only devices of a simulated gateway site: identified at the bench, then heard
+        #: through the gateway (a listener, or one anchor, on USB) that records in gateway mode.
+        self.radio_only: list[str] = radio_only(self.site) if self.site is not None else []
+        if self.radio_only:
+            self.hub.record_roles = ("anchor", "tag", "listener")
+        self.hub.over_air_finished.connect(self._over_air_finished)
+        #: Over-the-air writes (app.workflow.ota.DeviceWrite) once done; None before.
+        self.over_air: list | None = None
+        self.over_air_pending = False
         self.hub.identified.connect(self._on_identified)
         self.hub.exchanges_received.connect(self._on_batch)
         self.hub.link_lost.connect(lambda d: self._on_link(d, False))
@@ -181,17 +193,54 @@ class Commissioning(QObject):
         return [d.id for d in self.session.devices if d.ranges and d.usb]
 
     def start_simulator(self) -> None:
-        """Start the simulated site in the background; ``simulator_ready`` when its ports are up."""
+        """Start the simulated site in the background; ``simulator_ready`` when its ports are up.
+
+        A gateway site's radio-only devices go through the bench first, one at a time (the
+        simulated technician plugs each in, it is identified and labelled, and unplugged)."""
         if self.sim is not None or self.site is None:
             return
         self.sim = SimulatedSite(self.site, speed=self.speed, site_path=self.site_path)
-        run = self.hands.start(self.sim.start)
+        run = self.hands.start(self._start_site)
 
-        def done(run_id, ports):
-            if run_id == run:
-                self.simulator_ready.emit()
+        def done(run_id, value):
+            if run_id != run:
+                return
+            _ports, benched, lines = value
+            for line in lines:
+                self.say("info", line)
+            if benched:
+                for b in benched:
+                    self.identities[b.identity.id] = b.identity
+                    self._ranging_on[b.identity.id] = False  # back in its box until needed
+                self._on_identified_many([b.identity for b in benched])
+            self.simulator_ready.emit()
 
         self.hands.finished.connect(done)
+
+    def _start_site(self):
+        """(ports, benched devices, bench lines): in the technician's thread."""
+        from app.workflow.bench import run_bench
+
+        ports = self.sim.start()
+        if not self.radio_only:
+            return ports, [], []
+        for dev in self.radio_only:  # still in their boxes
+            self.sim.request("power", id=dev, on=False)
+        lines: list[str] = [f"bench: {len(self.radio_only)} radio-only device(s), plugged in one "
+                            "at a time"]
+        site = self.site
+
+        def plug(dev: str) -> str:
+            self.sim.request("power", id=dev, on=True)
+            return self.sim.request("bench", id=dev, plug=True)["path"]
+
+        def unplug(dev: str) -> None:
+            self.sim.request("bench", id=dev, plug=False)
+            self.sim.request("power", id=dev, on=False)
+
+        benched = run_bench([(d, site.device(d).role) for d in self.radio_only], site.uwb,
+                            plug=plug, unplug=unplug, store=None, say=lines.append)
+        return ports, benched, lines
 
     def connect_ports(self, ports) -> None:
         """Identify (and record from) every port, in one worker each."""
@@ -216,12 +265,32 @@ class Commissioning(QObject):
 
     def _on_identified(self, ident) -> None:
         self.identities[ident.id] = ident
+        self._on_identified_many([ident])
+        if self.radio_only and ident.id in self.gateways():
+            self.hub.set_monitor(ident.id)
+
+    def _on_identified_many(self, idents) -> None:
         try:
-            self.connect_step.identified([ident])
+            self.connect_step.identified(list(idents))
         except Exception as exc:  # noqa: BLE001 - the database refusing is shown, not fatal here
             self.failed.emit(str(exc))
-        self.collector = Collector([d.id for d in self.session.devices], self.tags)
+        self.collector = self._new_collector()
         self.devices_changed.emit()
+
+    def gateways(self) -> list[str]:
+        """Devices on USB that relay the radio-only ones: the listeners, else the first anchor."""
+        on_usb = [i for i in self.identities.values() if not i.port.startswith("bench:")]
+        found = [i.id for i in on_usb if i.role == "listener"]
+        return found or [i.id for i in on_usb if i.role == "anchor"][:1]
+
+    def port_ids(self) -> list[str]:
+        """Devices whose own reports arrive on a port of this laptop."""
+        return [d.id for d in self.session.devices if not d.port.startswith("bench:")]
+
+    def _new_collector(self) -> Collector:
+        if self.radio_only:
+            return RelayedCollector(self.port_ids(), self.tags)
+        return Collector([d.id for d in self.session.devices], self.tags)
 
     def _on_batch(self, batch) -> None:
         self.batches += 1
@@ -240,17 +309,57 @@ class Commissioning(QObject):
         for dev in self.ranging:
             on = dev in want
             if self._ranging_on.get(dev, True) != on:
-                self.hub.set_ranging(dev, on)
+                if self.hub.on_port(dev):
+                    self.hub.set_ranging(dev, on)
+                elif self.sim is not None:  # radio-only: the technician switches it
+                    self.sim.request("power", id=dev, on=on)
                 self._ranging_on[dev] = on
 
     def new_phase(self) -> Collector:
         """Start collecting afresh (the devices were moved: calibration is over)."""
-        self.collector = Collector([d.id for d in self.session.devices], self.tags)
+        self.collector = self._new_collector()
         return self.collector
 
     def write_calibration(self, device_id: str, record) -> None:
-        """Queue a calibration record to the device's link worker (``command_finished``)."""
-        self.hub.write_calibration(device_id, record)
+        """Queue a calibration record to the device's link worker (``command_finished``); a
+        radio-only device gets it over the air after the export (:meth:`write_over_air`)."""
+        if self.hub.on_port(device_id):
+            self.hub.write_calibration(device_id, record)
+
+    # --- over the air (a gateway site) -----------------------------------------------------
+    def write_over_air(self, out_dir) -> bool:
+        """Every radio-only device's position and calibration through the gateway, read back;
+        ``over_air_done`` when finished (over_air.csv in ``out_dir``). False: nothing to do."""
+        from app.workflow.gateway import over_air_targets
+
+        gws = [g for g in self.gateways() if self.hub.on_port(g)]
+        out = self.aligned
+        if not self.radio_only or not gws or out is None or self.over_air_pending:
+            return False
+        addr = {i.id: i.info.short_addr for i in self.identities.values()}
+        targets = over_air_targets(out.result, self.session, addr, set(self.port_ids()),
+                                   self.radio_config, self.bias_shape())
+        self.over_air_dir = Path(out_dir)
+        self.over_air_pending = True
+        self.say("info", f"writing positions and calibrations over the air through {gws[0]} into "
+                 f"{len(targets)} device(s)")
+        self.hub.write_over_air(gws[0], targets)
+        return True
+
+    def _over_air_finished(self, gateway: str, results) -> None:
+        from app.workflow.gateway import over_air_summary, write_over_air_csv
+
+        self.over_air_pending = False
+        self.over_air = list(results)
+        for w in results:
+            self.say("info" if w.ok else "warning", f"over the air: {w.text()}")
+        try:
+            write_over_air_csv(self.over_air_dir / "over_air.csv", results)
+        except Exception as exc:  # noqa: BLE001 - shown; the devices hold what they hold
+            self.say("error", f"over_air.csv not written: {exc}")
+        text, failed = over_air_summary(results)
+        self.say("warning" if failed else "info", text)
+        self.over_air_done.emit()
 
     @property
     def uwb_config(self) -> str:

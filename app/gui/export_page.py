@@ -73,6 +73,8 @@ class ExportPage(FlowPage):
         self.report.setWordWrap(True)
         self.report.setTextFormat(Qt.TextFormat.RichText)
         self.body.addWidget(self.report, 1)
+        self._files: dict = {}
+        ctx.over_air_done.connect(self._over_air_done)
 
     def _browse(self) -> None:
         path = QFileDialog.getExistingDirectory(self, "Export folder", self.folder.text())
@@ -116,11 +118,36 @@ class ExportPage(FlowPage):
             self.report.setText("<span style='color:#b71c1c'>Export failed: "
                                 f"{html.escape(str(exc))}</span>")
             return
+        if ctx.radio_only and ctx.write_over_air(self.folder_path):
+            # a gateway site: exported once every radio-only device holds what it should
+            self._files = files
+            self.export_button.setEnabled(False)
+            self.report.setText("Files written. Writing each radio-only device's position and "
+                                "calibration over the air through the gateway, and reading them "
+                                "back ...")
+            self.tick()
+            return
+        self._finish(files)
+
+    def _over_air_done(self) -> None:
+        files = dict(self._files)
+        files["over_air"] = self.folder_path / "over_air.csv"
+        self.export_button.setEnabled(True)
+        self._finish(files)
+
+    def _finish(self, files: dict) -> None:
+        ctx = self.ctx
         ctx.session.exported = tuple(str(p) for p in files.values())
         written = self._write_devices() if self.to_devices.isChecked() else []
         items = "".join(f"<li>{html.escape(Path(p).name)}</li>" for p in files.values())
         devices = (f"<br>Calibration records sent to {', '.join(written)}; each device's answer "
                    "appears in the message line." if written else "")
+        if ctx.over_air is not None:
+            from app.workflow.gateway import over_air_summary
+
+            text, failed = over_air_summary(ctx.over_air)
+            colour = "#b71c1c" if failed else "#1b5e20"
+            devices += f"<br><span style='color:{colour}'>{html.escape(text)}</span>"
         self.report.setText(f"<b>Written to {html.escape(str(self.folder_path))}:</b><ul>{items}</ul>"
                             f"Commissioning result and device calibrations saved in "
                             f"{html.escape(str(ctx.store.path))}.{devices}")
@@ -130,7 +157,7 @@ class ExportPage(FlowPage):
 
     def refresh(self) -> None:
         self.runner.pump()
-        self.busy = self.runner.pending
+        self.busy = self.runner.pending or self.ctx.over_air_pending
 
     def _write_devices(self) -> list[str]:
         """Send every measured device its calibration record (queued to its link worker)."""
@@ -138,7 +165,7 @@ class ExportPage(FlowPage):
         cfg = ctx.radio_config
         sent = []
         for c in ctx.session.calibrations.values():
-            if c.source == "measured" and cfg is not None:
+            if c.source == "measured" and cfg is not None and ctx.hub.on_port(c.id):
                 ctx.hub.write_calibration(c.id, dc.device_record(c, cfg.channel, cfg.prf_mhz,
                                                                  ctx.bias_shape()))
                 sent.append(c.id)

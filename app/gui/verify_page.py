@@ -22,6 +22,9 @@ from app.errors import UwbcError
 from app.gui.widgets import FlowPage, ProgressRow
 from app.workflow import verify
 
+#: After a point's dwell, its ranges are looked for this often [s] (a gateway delivers late).
+DATA_LOOK_S = 0.5
+
 HEADER = ("point", "x [m]", "y [m]", "z [m]", "measured x, y, z [m]", "error horiz. [m]",
           "error 3-D [m]", "predicted 3σ horiz. [m]", "verdict")
 FAIL = QColor("#ffcdd2")
@@ -140,6 +143,7 @@ class VerifyPage(FlowPage):
         name = verify.stop_name(self.ctx.tags[0], self.points.ids[k])
         self.ctx.collector.begin_stop(name, time.monotonic())
         self.current = (k, time.monotonic())
+        self._looked = 0.0
 
     def refresh(self) -> None:
         if self.current is None:
@@ -147,12 +151,24 @@ class VerifyPage(FlowPage):
         k, t0 = self.current
         ctx = self.ctx
         dwell = ctx.stop_seconds / ctx.speed + ctx.collector.settle_s
-        self.progress.set((time.monotonic() - t0) / dwell, f"tag on point {self.points.ids[k]}")
-        if time.monotonic() - t0 > dwell:
-            ctx.collector.end_stop(time.monotonic())
-            self.current = None
-            self.queue.pop(0)
-            self._next()
+        elapsed = time.monotonic() - t0
+        self.progress.set(elapsed / dwell, f"tag on point {self.points.ids[k]}")
+        if elapsed <= dwell:
+            return
+        # after the dwell, until the point's ranges are in (a gateway delivers them late),
+        # or the timeout: then it is located with what came (or named as not located)
+        name = verify.stop_name(ctx.tags[0], self.points.ids[k])
+        now = time.monotonic()
+        if elapsed <= dwell + ctx.steps.options.timeout_s:
+            if now - self._looked < DATA_LOOK_S:
+                return
+            self._looked = now
+            if not verify.point_has_data(ctx.collector.snapshot(), name, ctx.anchors, ctx.tags[0]):
+                return
+        ctx.collector.end_stop(time.monotonic())
+        self.current = None
+        self.queue.pop(0)
+        self._next()
 
     def _finish(self) -> None:
         ctx = self.ctx

@@ -43,6 +43,8 @@ class _Requests(QObject):
 
     ranging = Signal(bool)
     calibration = Signal(object)
+    monitor = Signal()
+    over_air = Signal(object)  # [app.workflow.ota.Target]
     stop = Signal()
 
 
@@ -55,6 +57,7 @@ class LinkWorker(QObject):
     link_restored = Signal(str)
     failed = Signal(str, str)          # port, message
     command_finished = Signal(str, str, bool, str)  # device, command, ok, message
+    over_air_finished = Signal(str, object)  # gateway, [app.workflow.ota.DeviceWrite]
     stopped = Signal(str)              # port
 
     def __init__(self, port: str, store, session_id: int | None,
@@ -144,6 +147,32 @@ class LinkWorker(QObject):
             self.command_finished.emit(self.device, "write calibration", False, str(exc))
 
     @Slot()
+    def set_monitor(self) -> None:
+        """Gateway mode: the device reports every Final it overhears (the radio-only ranges)."""
+        from app.link import protocol as P
+
+        try:
+            self._client().set_monitor(P.Monitor.FINALS)
+            self.command_finished.emit(self.device, "gateway mode", True, "")
+        except UwbcError as exc:
+            self.command_finished.emit(self.device, "gateway mode", False, str(exc))
+
+    @Slot(object)
+    def write_over_air(self, targets) -> None:
+        """Positions and calibrations through this gateway into radio-only devices, read back.
+
+        Runs on this worker's thread: the relayed replies come on this port, and recording
+        carries on when it is done."""
+        from app.workflow.ota import DeviceWrite, write_devices
+
+        try:
+            results = write_devices(self._rec.readers[0] if self._rec else None, targets,
+                                    gateway=self.device)
+        except (UwbcError, AttributeError) as exc:
+            results = [DeviceWrite(t.id, False, f"{self.device}: {exc}", 0, 0) for t in targets]
+        self.over_air_finished.emit(self.device, results)
+
+    @Slot()
     def stop(self) -> None:
         if self._timer is not None:
             self._timer.stop()
@@ -173,6 +202,7 @@ class LinkHub(QObject):
     link_restored = Signal(str)
     failed = Signal(str, str)
     command_finished = Signal(str, str, bool, str)
+    over_air_finished = Signal(str, object)
 
     def __init__(self, parent=None) -> None:
         super().__init__(parent)
@@ -182,6 +212,8 @@ class LinkHub(QObject):
         self._by_device: dict[str, str] = {}
         #: Device seconds per host second: the simulation's speed (1 for real devices).
         self.device_rate = 1.0
+        #: Roles whose ports are recorded (a gateway site records its listener too).
+        self.record_roles = ("anchor", "tag")
 
     def open(self, ports, store, session_id) -> None:
         """Start a worker for every port (identification first, then recording)."""
@@ -190,11 +222,15 @@ class LinkHub(QObject):
                 continue
             thread = QThread(self)
             thread.setObjectName(f"link {port}")
-            worker = LinkWorker(port, store, session_id, device_rate=self.device_rate)
+            worker = LinkWorker(port, store, session_id, record_roles=self.record_roles,
+                                device_rate=self.device_rate)
             worker.moveToThread(thread)
             req = _Requests()
             req.ranging.connect(worker.set_ranging)
             req.calibration.connect(worker.write_calibration)
+            req.monitor.connect(worker.set_monitor)
+            req.over_air.connect(worker.write_over_air)
+            worker.over_air_finished.connect(self.over_air_finished)
             req.stop.connect(worker.stop)
             thread.started.connect(worker.start)
             # quit from the worker's own thread: the GUI thread may be waiting for it
@@ -222,6 +258,16 @@ class LinkHub(QObject):
 
     def write_calibration(self, device: str, record) -> None:
         self._requests[self._by_device[device]].calibration.emit(record)
+
+    def on_port(self, device: str) -> bool:
+        """The device has a link worker (it is on a USB port of this laptop)."""
+        return device in self._by_device
+
+    def set_monitor(self, device: str) -> None:
+        self._requests[self._by_device[device]].monitor.emit()
+
+    def write_over_air(self, gateway: str, targets) -> None:
+        self._requests[self._by_device[gateway]].over_air.emit(list(targets))
 
     def threads(self) -> list[QThread]:
         return list(self._threads.values())

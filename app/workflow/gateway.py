@@ -284,35 +284,56 @@ class GatewayRun(_Run):
     def write_over_air(self) -> None:
         """Every radio-only device gets its position (anchors) and calibration record through
         the gateway, read back and compared; one line per device, failures named."""
-        from app.core.tables import write_csv
-        from app.workflow.ota import Target, write_devices
+        from app.workflow.ota import write_devices
 
-        res, s, ctx = self.report.result, self.session, self.ctx
-        cfg = ctx.radio
-        pos = {d: tuple(float(v) for v in res.positions_m[k]) for k, d in enumerate(res.ids)
-               if res.roles[k] == "anchor"}
-        targets = []
-        for d in s.devices:
-            if d.id in self.on_port or not d.ranges or d.id not in self.addr:
-                continue
-            cal = s.calibrations.get(d.id)
-            rec = (dc.device_record(cal, cfg.channel, cfg.prf_mhz, ctx.bias_shape())
-                   if cal is not None and cal.delay_ns is not None else None)
-            targets.append(Target(d.id, self.addr[d.id], pos.get(d.id), rec))
+        ctx = self.ctx
+        targets = over_air_targets(self.report.result, self.session, self.addr, set(self.on_port),
+                                   ctx.radio, ctx.bias_shape())
         gw = self.gateways[0]
         reader = next(r for r in self.station.recorder.readers if r.name == self.on_port[gw])
         self.say(0.97, f"writing positions and calibrations over the air through {gw} into "
                  f"{len(targets)} device(s)")
         results = write_devices(reader, targets, gateway=gw, say=lambda w: self.say(-1, w.text()))
         self.report.over_air = results
-        failed = [w for w in results if not w.ok]
-        for w in failed:
-            self.report.warnings.append(f"over the air: {w.message}; write it again when the device "
-                                        "is reachable (or plug it in)")
+        for w in results:
+            if not w.ok:
+                self.report.warnings.append(f"over the air: {w.message}; write it again when the "
+                                            "device is reachable (or plug it in)")
         path = self.out / "over_air.csv"
-        write_csv(path, ["device", "ok", "rounds", "retries", "message"],
-                  ([w.id, int(w.ok), w.rounds, w.retries, w.message] for w in results))
+        write_over_air_csv(path, results)
         self.report.files["over_air"] = path
-        self.say(0.99, f"over the air: {len(results) - len(failed)} of {len(results)} device(s) "
-                 "hold their position and calibration (read back equal)"
-                 + (f"; FAILED: {', '.join(w.id for w in failed)}" if failed else ""))
+        self.say(0.99, over_air_summary(results)[0])
+
+
+def over_air_targets(result, session, short_addr: dict, on_port: set, radio, shape) -> list:
+    """What each radio-only ranging device should hold: its solved position (anchors) and
+    its calibration record (app.workflow.ota.Target), in the session's order."""
+    from app.workflow.ota import Target
+
+    pos = {d: tuple(float(v) for v in result.positions_m[k]) for k, d in enumerate(result.ids)
+           if result.roles[k] == "anchor"}
+    targets = []
+    for d in session.devices:
+        if d.id in on_port or not d.ranges or d.id not in short_addr:
+            continue
+        cal = session.calibrations.get(d.id)
+        rec = (dc.device_record(cal, radio.channel, radio.prf_mhz, shape)
+               if cal is not None and cal.delay_ns is not None and radio is not None else None)
+        targets.append(Target(d.id, short_addr[d.id], pos.get(d.id), rec))
+    return targets
+
+
+def write_over_air_csv(path, results) -> None:
+    """over_air.csv: device, ok, rounds, retries, message (one row per device written)."""
+    from app.core.tables import write_csv
+
+    write_csv(path, ["device", "ok", "rounds", "retries", "message"],
+              ([w.id, int(w.ok), w.rounds, w.retries, w.message] for w in results))
+
+
+def over_air_summary(results) -> tuple[str, list[str]]:
+    """The line for the technician, and the devices that failed."""
+    failed = [w.id for w in results if not w.ok]
+    return (f"over the air: {len(results) - len(failed)} of {len(results)} device(s) hold their "
+            "position and calibration (read back equal)"
+            + (f"; FAILED: {', '.join(failed)}" if failed else ""), failed)

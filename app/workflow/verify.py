@@ -182,10 +182,17 @@ def check_all(result, ex: Exchanges, cals, shape, anchors, tag: str, points: Poi
             for k, p in enumerate(points.ids)]
 
 
+def point_has_data(ex: Exchanges, name: str, anchors, tag: str) -> bool:
+    """The tag on point ``name`` has enough ranges to enough anchors to be located (the rule
+    that ends a point after its dwell, in the wizard and the CLI; a gateway delivers late)."""
+    st = rg.stop_statuses(ex, anchors, [tag]).get(name)
+    return st is not None and st.anchors_with(2 * MIN_RANGES) >= min(len(anchors), MIN_ANCHORS)
+
+
 def measure(sim, station, usb_ids, tag: str, anchors, points: Points, *, dwell_s: float,
             timeout_s: float, should_stop: Callable[[], bool], say=None) -> Exchanges:
     """The simulated technician puts the tag on every point; the exchanges recorded there."""
-    col = Collector(usb_ids, [tag])
+    col = type(station.collector)(usb_ids, [tag])  # a gateway's counts the relayed ranges
     station.set_collector(col)
     for k, (p, xyz) in enumerate(zip(points.ids, points.xyz_m)):
         if should_stop():
@@ -200,8 +207,7 @@ def measure(sim, station, usb_ids, tag: str, anchors, points: Points, *, dwell_s
         def done(name=name, t0=t0) -> bool:
             if time.monotonic() - t0 < dwell_s + col.settle_s:
                 return False
-            st = rg.stop_statuses(col.snapshot(), anchors, [tag]).get(name)
-            return st is not None and st.anchors_with(2 * MIN_RANGES) >= min(len(anchors), MIN_ANCHORS)
+            return point_has_data(col.snapshot(), name, anchors, tag)
 
         station.run_until(done, dwell_s + timeout_s, should_stop)
         col.end_stop(time.monotonic())
