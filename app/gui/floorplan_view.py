@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pyqtgraph as pg
+
+from app.gui import pgfix  # noqa: F401  (pyqtgraph issue 472)
 from PySide6.QtGui import QImage, QTransform
 
 from app.errors import InputError

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 import pyqtgraph as pg
+
+from app.gui import pgfix  # noqa: F401  (pyqtgraph issue 472)
 from PySide6.QtCore import QRectF, QTimer
 from PySide6.QtWidgets import QHBoxLayout, QLabel, QVBoxLayout, QWidget
 

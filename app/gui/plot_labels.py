@@ -14,6 +14,8 @@ import math
 
 import numpy as np
 import pyqtgraph as pg
+
+from app.gui import pgfix  # noqa: F401  (pyqtgraph issue 472)
 from PySide6.QtCore import QPointF, QRectF, Qt
 from PySide6.QtGui import QFont
 

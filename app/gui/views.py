@@ -17,6 +17,8 @@ import math
 
 import numpy as np
 import pyqtgraph as pg
+
+from app.gui import pgfix  # noqa: F401  (pyqtgraph issue 472)
 from PySide6.QtCore import QTimer
 
 from app.gui.plot_labels import EllipseScaleBar, Labels, fit_legend, legend_below, place_labels
