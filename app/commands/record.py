@@ -30,6 +30,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUT.csv", help="exchanges CSV to write")
     p.add_argument("--db", metavar="PATH", help="calibration database (default: the user's data folder)")
     p.add_argument("--baud", type=int, default=921_600, help="line rate of real UARTs (default 921600)")
+    p.add_argument("--gateway", action="append", default=[], metavar="ID",
+                   help="put the device ID (its label, or its port) in gateway mode first: it then "
+                   "reports every Final it overhears, so the ranges of radio-only devices reach "
+                   "the laptop (rows marked over_air); repeatable. A listener on USB needs no "
+                   "option")
     p.set_defaults(func=run)
 
 
@@ -52,6 +57,31 @@ def _finish(*steps) -> None:
                 log.warning("clean-up after a failed step also failed: %s", exc)
     if first is not None:
         raise first
+
+
+def _gateway_mode(rec, infos: dict, wanted: list[str]) -> list[str]:
+    """Put the --gateway devices in gateway mode (SetMonitor FINALS); their labels.
+
+    InputError (exit 2, before anything is recorded) naming an id that is on none of the ports.
+    """
+    from app.errors import InputError
+    from app.link import protocol as P
+    from app.workflow.station import client
+
+    by_label = {i.label: p for p, i in infos.items()}
+    done = []
+    for g in wanted:
+        port = by_label.get(g) or (g if g in infos else None)
+        if port is None:
+            raise InputError(f"--gateway {g}: no device with that id on the ports recorded "
+                             f"(they are {', '.join(sorted(by_label)) or 'none'})")
+        reader = next(r for r in rec.readers if r.name == port)
+        client(reader).set_monitor(P.Monitor.FINALS)
+        label = infos[port].label
+        print(f"uwbc record: {label} in gateway mode: it reports every Final it overhears",
+              file=sys.stderr, flush=True)
+        done.append(label)
+    return done
 
 
 def run(args: argparse.Namespace) -> int:
@@ -100,9 +130,10 @@ def run(args: argparse.Namespace) -> int:
                                 uwb_config={"channel": info.config.channel, "prf_mhz": info.config.prf_mhz,
                                             "preamble": info.config.preamble,
                                             "data_rate_kbps": info.config.data_rate_kbps})
+        gateways = _gateway_mode(rec, infos, args.gateway)
         sid = store.begin_session(kind="record", meta={
             "ports": ports, "seconds": args.seconds,
-            "devices": {p: i.label for p, i in infos.items()}})
+            "devices": {p: i.label for p, i in infos.items()}, "gateways": gateways})
         writer = store.journal(sid)
         rec.journal = writer
         rec.run(args.seconds)
