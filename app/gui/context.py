@@ -210,7 +210,7 @@ class Commissioning(QObject):
                 self.say("info", line)
             if benched:
                 for b in benched:
-                    self.identities[b.identity.id] = b.identity
+                    self.identities[b.identity.port] = b.identity
                     self._ranging_on[b.identity.id] = False  # back in its box until needed
                 self._on_identified_many([b.identity for b in benched])
             self.simulator_ready.emit()
@@ -264,7 +264,7 @@ class Commissioning(QObject):
         self.failed.emit(message)
 
     def _on_identified(self, ident) -> None:
-        self.identities[ident.id] = ident
+        self.identities[ident.port] = ident  # by port: two devices may share a label
         self._on_identified_many([ident])
         if self.radio_only and ident.id in self.gateways():
             self.hub.set_monitor(ident.id)

@@ -8,6 +8,7 @@ executed twice (a reboot is not repeated because its acknowledgement was lost).
 from __future__ import annotations
 
 import logging
+import random
 import threading
 
 from app.core.site import UwbConfig
@@ -16,6 +17,21 @@ from app.link import protocol as P
 from app.link.reader import PortReader
 
 log = logging.getLogger(__name__)
+
+
+#: Tokens are unique in this process over every client and port, from a random start: a
+#: device remembers its last replies by token, and a command of a new client (or of the next
+#: program to open the port) must never be answered with the reply to an older one.
+_TOKENS = {"next": random.SystemRandom().randrange(1, 0x10000)}
+_TOKENS_LOCK = threading.Lock()
+
+
+def next_token() -> int:
+    """A fresh 16-bit command token (1 ... 65535)."""
+    with _TOKENS_LOCK:
+        t = _TOKENS["next"]
+        _TOKENS["next"] = t % 0xFFFF + 1
+        return t
 
 
 class DeviceClient:
@@ -37,9 +53,8 @@ class DeviceClient:
         self.retried = 0
 
     def _next_token(self) -> int:
-        with self._lock:
-            self._token = self._token % 0xFFFF + 1
-            return self._token
+        self._token = next_token()
+        return self._token
 
     def command(self, build, what: str) -> P.Message:
         """Send ``build(token)`` until a reply arrives; LinkError after the last retry."""

@@ -25,10 +25,8 @@ TIMEOUT_S = 1.0
 def relay_client(reader, *, timeout_s: float = TIMEOUT_S, attempts: int = ATTEMPTS) -> DeviceClient:
     """The gateway's client for relayed commands: one per gateway, shared by every target
     (the gateway remembers relayed replies by token, so tokens must not repeat across
-    targets), its tokens starting at random (nor across sessions)."""
-    client = DeviceClient(reader, timeout_s=timeout_s, retries=attempts - 1)
-    client._token = random.randrange(0, 0xFFFF)
-    return client
+    targets; DeviceClient's tokens are unique in the process from a random start)."""
+    return DeviceClient(reader, timeout_s=timeout_s, retries=attempts - 1)
 
 
 class RelayedDevice:

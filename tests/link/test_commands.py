@@ -238,3 +238,31 @@ def test_twenty_devices_at_full_rate_short(tmp_path):
     assert all(s["dropped"]["total"] == 0 for s in stats["devices"].values())
     assert all(st.exchanges > 20 for st in rec.state.values())
     assert rec.exchanges > 2000
+
+
+def test_every_command_of_a_new_client_is_executed_not_answered_from_the_reply_cache(tmp_path):
+    """The device answers a retried token from its cache: a new client's (or a new program's)
+    stop, start, stop must each be carried out, and a label set by one program must be what
+    the next one reads (the simulator's truth)."""
+    from app.core.site import parse_site
+    from app.link.sim import Simulator
+    from app.workflow.bench import prepare
+    from app.workflow.station import client, identify
+
+    site = parse_site({"name": "two", "seed": 3, "uwb": {"channel": 5, "prf_mhz": 64,
+                                                          "preamble": 128, "data_rate_kbps": 6800},
+                       "devices": [{"id": "A1", "role": "anchor", "position": [0, 0, 2], "usb": True},
+                                   {"id": "A2", "role": "anchor", "position": [5, 0, 2], "usb": True}]})
+    with Simulator(site, tmp_path / "ports", speed=2.0) as sim:
+        path = sim.port_paths()["A1"]
+        rec = Recorder([path], None)
+        rec.open(identify=False)
+        try:
+            for want in (False, True, False):
+                c = client(rec.readers[0])  # a new client each time, as the steps do
+                c.start_ranging() if want else c.stop_ranging()
+                assert sim.call({"cmd": "truth"})["site"]["devices"][0]["ranging"] is want
+        finally:
+            rec.close()
+        prepare(path, "B7", P.Role.TALKER, site.uwb, identify_s=0)
+        assert [i.info.label for i in identify([path])] == ["B7"]  # at once, the next program

@@ -163,6 +163,11 @@ class SimFirmware:
                                           self.exchanges, self.ranging))
 
     # --- commands ----------------------------------------------------------------------
+    def new_host_session(self) -> None:
+        """The host closed the port: the next host numbers its commands afresh, so the
+        replies kept for retries of this host's tokens must not answer the next one's."""
+        self._replies.clear()
+
     def handle(self, msg: P.Message, now: float) -> P.Message | None:
         """Execute a host command and return its reply (a retry gets the cached reply)."""
         token = getattr(msg, "token", None)

@@ -213,6 +213,7 @@ class PtyPort:
                 fw.buffering = False
                 fw.drops.no_host += len(fw.outbox) + sum(1 for t, _ in self._wq if t is not None)
                 fw.outbox.clear()
+                fw.new_host_session()
                 self._wq.clear()
                 self._head_partial = False
             self.host_open = self.ready = False

@@ -311,6 +311,7 @@ class Simulator(InstallerCommands):
             d["stored_calibration"] = [vars_of(c) for c in fw.calibration.values()]
             d["identify_count"] = fw.identify_count
             d["identifying"] = fw.identifying(now)
+            d["ranging"] = bool(fw.ranging)
         doc["bias"] = {k: getattr(net.radio.bias, k) for k in ("a1", "a2", "a3", "a4")}
         doc["speed_of_light_m_s"] = 299_702_547.0
         return {"site": doc}

@@ -30,7 +30,7 @@ class ConnectStep(Step):
         """Devices that answered (more may follow in the wizard)."""
         ctx = self.ctx
         for ident in idents:
-            self.identities[ident.id] = ident
+            self.identities[ident.port] = ident  # by port: two devices may share a label
         ctx.defer(remember_devices, ctx.store, list(idents))
         ordered = sorted(self.identities.values(), key=lambda i: (self.order.get(i.id, 999), i.id))
         devices = statuses(ordered, ctx.store if use_database else None)
