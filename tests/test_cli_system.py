@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 import struct
 
 import numpy as np
@@ -111,11 +112,21 @@ def test_relative_solve_without_survey(tmp_path):
 
 
 def test_quality_check_fails_with_exit_1_and_keeps_the_result(tmp_path):
+    """--max-sigma3 is the worst covered 3-sigma of the uncertainty map: the largest value of
+    the map `uwbc heatmap` writes for the result, as in `uwbc commission`."""
     _, ranges, surv = _write_inputs(tmp_path)
     out = tmp_path / "r.json"
-    proc = run_uwbc("solve", ranges, "--survey", surv, "--max-sigma3", "0.01", "-o", out)
-    assert proc.returncode == 1
-    assert "exceeds --max-sigma3" in proc.stderr and out.exists()
+    assert run_uwbc("solve", ranges, "--survey", surv, "-o", out).returncode == 0
+    assert run_uwbc("heatmap", out, "-o", tmp_path / "map.csv").returncode == 0
+    with (tmp_path / "map.csv").open() as fh:
+        cells = [float(r["sigma3_m"]) for r in csv.DictReader(fh) if r["sigma3_m"]]
+    worst = max(v for v in cells if math.isfinite(v))
+    ok = run_uwbc("solve", ranges, "--survey", surv, "--max-sigma3", f"{worst * 1.02:.6f}", "-o", out)
+    assert ok.returncode == 0, ok.stderr
+    proc = run_uwbc("solve", ranges, "--survey", surv, "--max-sigma3", f"{worst * 0.98:.6f}", "-o", out)
+    assert proc.returncode == 1 and out.exists()
+    last = proc.stderr.strip().splitlines()[-1]
+    assert f"the worst covered 3-sigma error is {worst:.3f} m, above --max-sigma3" in last
 
 
 def _one_line_error(proc, *parts):

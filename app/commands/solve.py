@@ -86,8 +86,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reject-sigma", type=positive_m, default=3.0, metavar="K",
                    help="reject a range whose normalised residual exceeds K (default 3.0)")
     p.add_argument("--max-sigma3", type=positive_m, metavar="M",
-                   help="quality check: exit 1 when an anchor's largest 3-sigma semi-axis "
-                   "exceeds M metres (the result is written anyway)")
+                   help="quality check: exit 1 when the worst 3-sigma error of a tag over the "
+                   "covered floor (the uncertainty map, as `uwbc heatmap` draws it) exceeds M "
+                   "metres, as in `uwbc commission` (the result is written anyway)")
     p.add_argument("-o", "--output", required=True, metavar="RESULT.json",
                    help="result file (JSON, see docs/system-calibration.md)")
     p.set_defaults(func=run)
@@ -136,15 +137,14 @@ def run(args: argparse.Namespace) -> int:
         if not verdict.ok:
             raise QualityError(f"{summary(verdict)} (result written to {args.output})")
     if args.max_sigma3 is not None:
-        worst = []
-        for k, (d, r) in enumerate(zip(res.ids, res.roles)):
-            if r == "anchor":
-                s3 = 3 * math.sqrt(max(float(np.linalg.eigvalsh(res.marginals_m2[k]).max()), 0.0))
-                if s3 > args.max_sigma3:
-                    worst.append(f"{d} ({s3:.2f} m)")
-        if worst:
-            raise QualityError(f"3-sigma of {', '.join(worst)} exceeds --max-sigma3 "
-                               f"{args.max_sigma3} m (result written to {args.output})")
+        # the same check as `uwbc commission --max-sigma3`: the uncertainty map (eq. 18)
+        from app.workflow.solver import heatmap
+
+        worst = heatmap(res).worst_sigma3_m
+        if not worst <= args.max_sigma3:
+            raise QualityError(f"the worst covered 3-sigma error is {worst:.3f} m, above "
+                               f"--max-sigma3 {args.max_sigma3:g} m (result written to "
+                               f"{args.output})")
     return 0
 
 
