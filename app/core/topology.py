@@ -10,7 +10,7 @@ covariance (inverse Hessian, tags eliminated first) and the warnings a technicia
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -23,7 +23,8 @@ from app.core.initialise import relative_positions
 from app.core.ranging_data import RangeData, Survey, canonical
 from app.core.topology_checks import (MIRROR_CHECK_RMS_M, Prepared, mirror_check, prepare,
                                       rejection_warning, sigma_warnings)
-from app.core.topology_result import assemble
+# the result types live beside the code that assembles them; imported from here too
+from app.core.topology_result import Outlier, TopologyResult, assemble  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -61,75 +62,6 @@ class SolveOptions:
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-
-@dataclass(frozen=True)
-class Outlier:
-    """A rejected observation: a range pair (``coord`` None) or a surveyed coordinate."""
-
-    from_id: str
-    to_id: str
-    range_m: float
-    residual_m: float
-    normalised: float
-    rows: int = 1
-    coord: str | None = None
-
-
-@dataclass(frozen=True, eq=False)
-class TopologyResult:
-    """Result of :func:`solve_topology`.
-
-    ids, roles (``"anchor"``/``"tag"``), surveyed : per located device.
-    positions_m : (n, 3) [m]. marginals_m2 : (n, 3, 3) per-device covariance [m^2].
-    anchor_ids, anchor_cov_m2 : joint covariance (3 na, 3 na) [m^2] of the anchors (x, y, z
-        of each anchor in ``anchor_ids`` order), the Cov[a^ - a] of eq. 17 and 18.
-    outliers : rejected observations. sigma_uwb_m, sigma_estimated : the sigma of one
-    range row, sqrt(row_sigma_m^2 + link_sigma_m^2) (row scatter and link-to-link part).
-    range_offset_m : common range offset (0 unless estimated), range_offset_std_m.
-    chi2, dof : final cost and redundancy. relative : True without a survey (frame fixed
-    by three anchors). frame : how the frame is defined. per_device : residual statistics.
-    """
-
-    ids: tuple[str, ...]
-    roles: tuple[str, ...]
-    surveyed: tuple[bool, ...]
-    positions_m: np.ndarray
-    marginals_m2: np.ndarray
-    anchor_ids: tuple[str, ...]
-    anchor_cov_m2: np.ndarray
-    outliers: tuple[Outlier, ...]
-    sigma_uwb_m: float
-    sigma_estimated: bool
-    warnings: tuple[str, ...]
-    relative: bool
-    frame: str
-    success: bool
-    message: str
-    chi2: float = float("nan")
-    dof: int = 0
-    iterations: int = 0
-    rounds: int = 0
-    range_offset_m: float = 0.0
-    range_offset_std_m: float = 0.0
-    mirror_delta_chi2: float = float("nan")
-    link_sigma_m: float = float("nan")
-    row_sigma_m: float = float("nan")
-    max_range_m: float = float("nan")
-    unlocated: tuple[str, ...] = ()
-    per_device: dict = field(default_factory=dict)
-    options: dict = field(default_factory=dict)
-    device_offsets: object = None   # app.core.device_offsets.OffsetEstimate when estimated
-
-    def position(self, device_id: str) -> np.ndarray:
-        return self.positions_m[self.ids.index(device_id)]
-
-    def marginal(self, device_id: str) -> np.ndarray:
-        return self.marginals_m2[self.ids.index(device_id)]
-
-    @property
-    def is_anchor(self) -> np.ndarray:
-        return np.array([r == "anchor" for r in self.roles], dtype=bool)
 
 
 def _progress(progress, fraction: float, text: str) -> None:

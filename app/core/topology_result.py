@@ -1,11 +1,83 @@
-"""Turn the final fit of the topology pipeline into a :class:`TopologyResult`."""
+"""The result of the topology pipeline (:class:`TopologyResult`, :class:`Outlier`), and how
+the final fit is turned into one."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from app.core import nls
 from app.core.topology_checks import Prepared
+
+
+@dataclass(frozen=True)
+class Outlier:
+    """A rejected observation: a range pair (``coord`` None) or a surveyed coordinate."""
+
+    from_id: str
+    to_id: str
+    range_m: float
+    residual_m: float
+    normalised: float
+    rows: int = 1
+    coord: str | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class TopologyResult:
+    """Result of :func:`solve_topology`.
+
+    ids, roles (``"anchor"``/``"tag"``), surveyed : per located device.
+    positions_m : (n, 3) [m]. marginals_m2 : (n, 3, 3) per-device covariance [m^2].
+    anchor_ids, anchor_cov_m2 : joint covariance (3 na, 3 na) [m^2] of the anchors (x, y, z
+        of each anchor in ``anchor_ids`` order), the Cov[a^ - a] of eq. 17 and 18.
+    outliers : rejected observations. sigma_uwb_m, sigma_estimated : the sigma of one
+    range row, sqrt(row_sigma_m^2 + link_sigma_m^2) (row scatter and link-to-link part).
+    range_offset_m : common range offset (0 unless estimated), range_offset_std_m.
+    chi2, dof : final cost and redundancy. relative : True without a survey (frame fixed
+    by three anchors). frame : how the frame is defined. per_device : residual statistics.
+    """
+
+    ids: tuple[str, ...]
+    roles: tuple[str, ...]
+    surveyed: tuple[bool, ...]
+    positions_m: np.ndarray
+    marginals_m2: np.ndarray
+    anchor_ids: tuple[str, ...]
+    anchor_cov_m2: np.ndarray
+    outliers: tuple[Outlier, ...]
+    sigma_uwb_m: float
+    sigma_estimated: bool
+    warnings: tuple[str, ...]
+    relative: bool
+    frame: str
+    success: bool
+    message: str
+    chi2: float = float("nan")
+    dof: int = 0
+    iterations: int = 0
+    rounds: int = 0
+    range_offset_m: float = 0.0
+    range_offset_std_m: float = 0.0
+    mirror_delta_chi2: float = float("nan")
+    link_sigma_m: float = float("nan")
+    row_sigma_m: float = float("nan")
+    max_range_m: float = float("nan")
+    unlocated: tuple[str, ...] = ()
+    per_device: dict = field(default_factory=dict)
+    options: dict = field(default_factory=dict)
+    device_offsets: object = None   # app.core.device_offsets.OffsetEstimate when estimated
+
+    def position(self, device_id: str) -> np.ndarray:
+        return self.positions_m[self.ids.index(device_id)]
+
+    def marginal(self, device_id: str) -> np.ndarray:
+        return self.marginals_m2[self.ids.index(device_id)]
+
+    @property
+    def is_anchor(self) -> np.ndarray:
+        return np.array([r == "anchor" for r in self.roles], dtype=bool)
 
 
 def marginals(model: nls.Model, done) -> np.ndarray:
@@ -31,8 +103,6 @@ def _marginals(model: nls.Model, done) -> tuple[np.ndarray, np.ndarray]:
 def assemble(prep: Prepared, model: nls.Model, done, sigma: float, estimated: bool,
              warnings: list[str], frame: str, relative: bool, opts, mirror_delta: float):
     """Build the result object (marginals, joint anchor covariance, outliers, statistics)."""
-    from app.core.topology import Outlier, TopologyResult  # the result types live there
-
     fit = done.fit
     lay = model.layout()
     marg, pad = _marginals(model, done)

@@ -182,15 +182,15 @@ class Commissioning(QObject):
     # --- devices ---------------------------------------------------------------------------
     @property
     def anchors(self) -> list[str]:
-        return [d.id for d in self.session.devices if d.role == "anchor"]
+        return self.steps.anchors
 
     @property
     def tags(self) -> list[str]:
-        return [d.id for d in self.session.devices if d.role == "tag"]
+        return self.steps.tags
 
     @property
     def ranging(self) -> list[str]:
-        return [d.id for d in self.session.devices if d.ranges and d.usb]
+        return self.steps.ranging
 
     def start_simulator(self) -> None:
         """Start the simulated site in the background; ``simulator_ready`` when its ports are up.
@@ -363,7 +363,7 @@ class Commissioning(QObject):
 
     @property
     def uwb_config(self) -> str:
-        return self.session.devices[0].uwb_config if self.session.devices else ""
+        return self.steps.uwb_config
 
     @property
     def radio_config(self):
