@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +69,64 @@ class UwbConfig:
             raise InputError(f"{where}.data_rate_kbps: {self.data_rate_kbps} is not 110, 850 or 6800")
         if not (0.0 <= self.tx_power_db <= 33.5):
             raise InputError(f"{where}.tx_power_db: {self.tx_power_db} is outside 0 ... 33.5 dB")
+
+    # --- the calibration database's key (coefficients are stored per configuration) ---------
+    @property
+    def key(self) -> str:
+        """Canonical text key, e.g. ``ch5-prf64-p128-6800kbps`` (the TX power is not part of it)."""
+        return f"ch{self.channel}-prf{self.prf_mhz}-p{self.preamble}-{self.data_rate_kbps}kbps"
+
+    def as_dict(self) -> dict[str, int]:
+        """The site-file form ``{"channel":..,"prf_mhz":..,"preamble":..,"data_rate_kbps":..}``."""
+        return {"channel": self.channel, "prf_mhz": self.prf_mhz, "preamble": self.preamble,
+                "data_rate_kbps": self.data_rate_kbps}
+
+    def checked(self) -> "UwbConfig":
+        """Itself, or InputError naming the first value the DW1000 does not have."""
+        checks = (("channel", self.channel, CHANNELS), ("PRF [MHz]", self.prf_mhz, PRFS_MHZ),
+                  ("preamble length", self.preamble, PREAMBLES),
+                  ("data rate [kbit/s]", self.data_rate_kbps, DATA_RATES_KBPS))
+        for what, value, allowed in checks:
+            if value not in allowed:
+                raise InputError(f"UWB {what} {value!r} does not exist on the DW1000 "
+                                 f"(one of {', '.join(map(str, allowed))})")
+        return self
+
+    @classmethod
+    def from_key(cls, key: str) -> "UwbConfig":
+        """Parse a canonical key (checked)."""
+        m = _KEY_RE.match(str(key).strip())
+        if not m:
+            raise InputError(f"UWB configuration {key!r} is not of the form ch5-prf64-p128-6800kbps")
+        return cls(*(int(g) for g in m.groups())).checked()
+
+    @classmethod
+    def coerce(cls, value) -> "UwbConfig":
+        """A checked UwbConfig from itself, a site-file dict or a canonical key."""
+        if isinstance(value, cls):
+            return value.checked()
+        if isinstance(value, str):
+            return cls.from_key(value)
+        if isinstance(value, dict) or hasattr(value, "keys"):
+            try:
+                return cls(*(_config_int(value[k], k) for k in
+                             ("channel", "prf_mhz", "preamble", "data_rate_kbps"))).checked()
+            except KeyError as exc:
+                raise InputError(f"UWB configuration {dict(value)!r} lacks {exc.args[0]!r}") from None
+        raise InputError(f"UWB configuration {value!r} is neither a dict nor a key")
+
+
+_KEY_RE = re.compile(r"^ch(\d+)-prf(\d+)-p(\d+)-(\d+)kbps$")
+
+
+def _config_int(value: Any, name: str) -> int:
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"UWB configuration {name} {value!r} is not a number") from None
+    if not math.isfinite(f) or f != int(f):
+        raise InputError(f"UWB configuration {name} {value!r} is not a whole number")
+    return int(f)
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,8 @@ from app.store.base import default_db_path
 from app.store.journal import JournalWriter
 from app.store.store import CalibrationStore, open_store
 from app.store.values import (BiasCoefficients, BiasRecord, Calibration, ClockOffsetRecord,
-                              Device, HwDelayRecord, Session, UwbConfig, normalize_eui64)
+                              Device, HwDelayRecord, SessionRecord, UwbConfig, normalize_eui64)
 
 __all__ = ["CalibrationStore", "JournalWriter", "default_db_path", "open_store", "UwbConfig",
-           "Device", "Session", "HwDelayRecord", "BiasRecord", "ClockOffsetRecord",
+           "Device", "SessionRecord", "HwDelayRecord", "BiasRecord", "ClockOffsetRecord",
            "BiasCoefficients", "Calibration", "normalize_eui64"]

@@ -10,7 +10,7 @@ from typing import Any, Iterable, Mapping
 from app.errors import InputError
 from app.store.base import guarded
 from app.store.journal import to_json
-from app.store.values import (CommissionedDevice, Commissioning, Site, SiteAnchor, SurveyPoint,
+from app.store.values import (CommissionedDevice, Commissioning, SiteAnchor, SiteRecord, SurveyPoint,
                               UwbConfig, normalize_eui64, utc_now)
 
 _SITE_DEVICE_KEYS = ("id", "role", "eui64", "position", "usb")
@@ -87,7 +87,7 @@ class SitesMixin:
     @guarded
     def save_site(self, name: str, anchors: Iterable[Any] = (), survey: Iterable[Any] | None = None,
                   uwb_config: UwbConfig | Mapping[str, Any] | str | None = None,
-                  meta: Mapping[str, Any] | None = None) -> Site:
+                  meta: Mapping[str, Any] | None = None) -> SiteRecord:
         """Save a site: its devices (replacing the stored list) and, if given, a new survey.
 
         Parameters
@@ -179,7 +179,7 @@ class SitesMixin:
         return row[1], tuple(SurveyPoint(*p) for p in pts)
 
     @guarded
-    def site(self, name: str) -> Site | None:
+    def site(self, name: str) -> SiteRecord | None:
         """A stored site with its devices and newest survey, or None."""
         with self._snapshot() as conn:
             row = conn.execute("SELECT id, name, uwb_config, meta FROM sites WHERE name = ?",
@@ -195,7 +195,7 @@ class SitesMixin:
             id=d[0], role=d[1], eui64=d[2], position=None if d[3] is None else (d[3], d[4], d[5]),
             usb=None if d[6] is None else bool(d[6]), meta=self._load_json(d[7], f"site {name}"))
             for d in devs)
-        return Site(name=row[1], uwb_config=row[2], anchors=anchors, survey=points or (),
+        return SiteRecord(name=row[1], uwb_config=row[2], anchors=anchors, survey=points or (),
                     survey_at=survey_at, meta=self._load_json(row[3], f"site {name}"))
 
     @guarded

@@ -16,7 +16,7 @@ from app.store.journal import (SELECT_EXCHANGE_ID, JournalWriter, event_dict, ex
 from app.store.progress import ProgressMixin
 from app.store.sites import SitesMixin
 from app.store.transfer import TransferMixin
-from app.store.values import ROLES, Device, Session, UwbConfig, iso_time, normalize_eui64, utc_now
+from app.store.values import ROLES, Device, SessionRecord, UwbConfig, iso_time, normalize_eui64, utc_now
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +76,7 @@ class CalibrationStore(CalibrationsMixin, SitesMixin, TransferMixin, ProgressMix
                          "WHERE id = ?", (utc_now(), received, lost, to_json(merged), session_id))
 
     @guarded
-    def session(self, session_id: int) -> Session:
+    def session(self, session_id: int) -> SessionRecord:
         """One session; InputError if there is none with that id."""
         rows = self._sessions("WHERE s.id = ?", (session_id,))
         if not rows:
@@ -84,18 +84,18 @@ class CalibrationStore(CalibrationsMixin, SitesMixin, TransferMixin, ProgressMix
         return rows[0]
 
     @guarded
-    def sessions(self, kind: str | None = None) -> list[Session]:
+    def sessions(self, kind: str | None = None) -> list[SessionRecord]:
         """All sessions (optionally of one kind), oldest first."""
         if kind is None:
             return self._sessions("", ())
         return self._sessions("WHERE s.kind = ?", (kind,))
 
-    def _sessions(self, where: str, params: tuple) -> list[Session]:
+    def _sessions(self, where: str, params: tuple) -> list[SessionRecord]:
         rows = self._conn().execute(
             "SELECT s.id, s.uid, s.kind, st.name, s.started_at, s.ended_at, s.received, s.lost, "
             f"s.meta FROM sessions s LEFT JOIN sites st ON st.id = s.site_id {where} ORDER BY s.id",
             params).fetchall()
-        return [Session(*r[:8], meta=self._load_json(r[8], f"session {r[0]}")) for r in rows]
+        return [SessionRecord(*r[:8], meta=self._load_json(r[8], f"session {r[0]}")) for r in rows]
 
     def _session_id_of_uid(self, conn, uid: str | None) -> int | None:
         if uid is None:

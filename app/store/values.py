@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any, Mapping
 
-from app.core.constants import CHANNELS, DATA_RATES_KBPS, PREAMBLES, PRFS_MHZ
+from app.core.constants import CHANNELS, DATA_RATES_KBPS, PREAMBLES, PRFS_MHZ  # noqa: F401
+from app.core.site import UwbConfig  # noqa: F401  (one radio configuration type)
 from app.errors import InputError
 
 ROLES = ("anchor", "tag", "listener")
 
-_KEY_RE = re.compile(r"^ch(\d+)-prf(\d+)-p(\d+)-(\d+)kbps$")
 _HEX = set("0123456789ABCDEF")
 
 
@@ -64,68 +63,6 @@ def iso_time(value: Any = None) -> str:
     if dt.tzinfo is None:
         dt = dt.replace(tzinfo=timezone.utc)
     return dt.astimezone(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-@dataclass(frozen=True)
-class UwbConfig:
-    """A DW1000 radio configuration; calibration coefficients are stored per configuration."""
-
-    channel: int
-    prf_mhz: int
-    preamble: int
-    data_rate_kbps: int
-
-    def __post_init__(self) -> None:
-        checks = (("channel", self.channel, CHANNELS), ("PRF [MHz]", self.prf_mhz, PRFS_MHZ),
-                  ("preamble length", self.preamble, PREAMBLES),
-                  ("data rate [kbit/s]", self.data_rate_kbps, DATA_RATES_KBPS))
-        for what, value, allowed in checks:
-            if value not in allowed:
-                raise InputError(f"UWB {what} {value!r} does not exist on the DW1000 "
-                                 f"(one of {', '.join(map(str, allowed))})")
-
-    @property
-    def key(self) -> str:
-        """Canonical text key, e.g. ``ch5-prf64-p128-6800kbps``."""
-        return f"ch{self.channel}-prf{self.prf_mhz}-p{self.preamble}-{self.data_rate_kbps}kbps"
-
-    def as_dict(self) -> dict[str, int]:
-        """The site-file form ``{"channel":..,"prf_mhz":..,"preamble":..,"data_rate_kbps":..}``."""
-        return {"channel": self.channel, "prf_mhz": self.prf_mhz, "preamble": self.preamble,
-                "data_rate_kbps": self.data_rate_kbps}
-
-    @classmethod
-    def from_key(cls, key: str) -> "UwbConfig":
-        """Parse a canonical key."""
-        m = _KEY_RE.match(str(key).strip())
-        if not m:
-            raise InputError(f"UWB configuration {key!r} is not of the form ch5-prf64-p128-6800kbps")
-        return cls(*(int(g) for g in m.groups()))
-
-    @classmethod
-    def coerce(cls, value: "UwbConfig | Mapping[str, Any] | str") -> "UwbConfig":
-        """A UwbConfig from itself, a site-file dict or a canonical key."""
-        if isinstance(value, cls):
-            return value
-        if isinstance(value, str):
-            return cls.from_key(value)
-        if isinstance(value, Mapping):
-            try:
-                return cls(*(_as_int(value[k], k) for k in
-                             ("channel", "prf_mhz", "preamble", "data_rate_kbps")))
-            except KeyError as exc:
-                raise InputError(f"UWB configuration {dict(value)!r} lacks {exc.args[0]!r}") from None
-        raise InputError(f"UWB configuration {value!r} is neither a dict nor a key")
-
-
-def _as_int(value: Any, name: str) -> int:
-    try:
-        f = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"UWB configuration {name} {value!r} is not a number") from None
-    if not math.isfinite(f) or f != int(f):
-        raise InputError(f"UWB configuration {name} {value!r} is not a whole number")
-    return int(f)
 
 
 @dataclass(frozen=True)
@@ -260,8 +197,9 @@ class Calibration:
 
 
 @dataclass(frozen=True)
-class Session:
-    """A recording or calibration session."""
+class SessionRecord:
+    """A recording or calibration session as the database keeps it (the commissioning's
+    live state is app.core.flow.Session)."""
 
     id: int
     uid: str
@@ -298,8 +236,9 @@ class SurveyPoint:
 
 
 @dataclass(frozen=True)
-class Site:
-    """A site with its devices and its newest survey."""
+class SiteRecord:
+    """A site with its devices and its newest survey, as the database keeps it (the site
+    file is app.core.site.Site)."""
 
     name: str
     uwb_config: str | None

@@ -20,7 +20,6 @@ from app.link import protocol as P
 from app.link.device import DeviceClient
 from app.link.recorder import Recorder
 from app.link.transport import SerialLink
-from app.store import UwbConfig as StoreConfig
 from app.workflow.collect import Collector
 
 log = logging.getLogger(__name__)
@@ -30,7 +29,7 @@ ROLE_NAMES = {P.Role.TALKER: "anchor", P.Role.LISTENER: "listener", P.Role.TAG: 
 
 def config_key(cfg) -> str:
     """The store's key of a UWB configuration (``ch5-prf64-p128-6800kbps``)."""
-    return StoreConfig(cfg.channel, cfg.prf_mhz, cfg.preamble, cfg.data_rate_kbps).key
+    return cfg.key
 
 
 @dataclass(frozen=True)
