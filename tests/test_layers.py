@@ -14,7 +14,8 @@ def test_import_contracts_hold(tmp_path):
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "Contracts: 3 kept, 0 broken" in proc.stdout
+    assert "Contracts: 4 kept, 0 broken" in proc.stdout
+    assert "the layers: commands over gui over workflow over link | store over core KEPT" in proc.stdout
 
 
 def test_contract_detects_a_violation(tmp_path):
@@ -34,3 +35,22 @@ def test_contract_detects_a_violation(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert "broken" in proc.stdout.lower()
+
+
+def test_the_layers_contract_detects_an_upward_import(tmp_path):
+    """A workflow module importing the GUI breaks the layers contract (so it can fail)."""
+    pkg = tmp_path / "app"
+    for sub in ("gui", "workflow", "link", "store", "core"):
+        (pkg / sub).mkdir(parents=True)
+        (pkg / sub / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "workflow" / "steps.py").write_text("import app.gui\n")
+    cfg = tmp_path / "contracts.toml"
+    cfg.write_text(
+        '[tool.importlinter]\nroot_packages = ["app"]\n'
+        '[[tool.importlinter.contracts]]\nname = "layers"\ntype = "layers"\n'
+        'layers = ["app.gui", "app.workflow", "app.link | app.store", "app.core"]\n')
+    exe = Path(sys.executable).with_name("lint-imports")
+    proc = subprocess.run([str(exe), "--config", str(cfg), "--no-cache"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "app.workflow.steps -> app.gui" in proc.stdout, proc.stdout
