@@ -13,7 +13,7 @@ import re
 import numpy as np
 import pytest
 
-from app.core import scenarios
+from tests.fixtures import scenarios
 from app.resources import DEMO_SITE, DEMO_SURVEY
 from tests.helpers import run_uwbc
 

@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from app.core import synth, twr
+from app.core import twr
+
+from tests.fixtures import synth
 from app.core.constants import TICK_S
 from app.core.timestamps import low_bits
 from tests.helpers import run_uwbc

@@ -8,7 +8,7 @@ import struct
 import numpy as np
 import pytest
 
-from app.core import scenarios
+from tests.fixtures import scenarios
 from tests.helpers import run_uwbc
 
 

@@ -17,7 +17,9 @@ import time
 
 import numpy as np
 
-from app.core import bias, synth, twr
+from app.core import bias, twr
+
+from tests.fixtures import synth
 from app.core.constants import SPEED_OF_LIGHT_AIR_M_S, TICK_S
 from tests.conftest import shared_dir
 from tests.core import headline

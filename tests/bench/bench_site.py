@@ -1,4 +1,4 @@
-"""The realistic NLOS-heavy site of issue 9 (app.core.scenarios.industrial), Monte Carlo.
+"""The realistic NLOS-heavy site of issue 9 (tests.fixtures.scenarios.industrial), Monte Carlo.
 
 Per seed (a new site each): 16 anchors (4 surveyed, nearly coplanar; a quarter below the tag
 stops), 14 tag stops all at 1.5 m, per-link errors N(0, 0.065 m), 25 % NLOS links
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core import scenarios
+from tests.fixtures import scenarios
 from app.core.topology import SolveOptions
 from tests.bench import system_mc
 

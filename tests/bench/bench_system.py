@@ -33,7 +33,9 @@ from pathlib import Path
 import numpy as np
 import scipy.optimize
 
-from app.core import heatmap, scenarios
+from app.core import heatmap
+
+from tests.fixtures import scenarios
 from app.core.ranging_data import Survey, pair_table
 from app.core.topology import SolveOptions, solve_topology
 from tests.bench import lias, system_mc

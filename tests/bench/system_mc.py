@@ -24,7 +24,8 @@ import numpy as np
 
 from app.core import covariance as cov
 from app.core import geometry as geo
-from app.core import nls, scenarios
+from app.core import nls
+from tests.fixtures import scenarios
 from app.core.ranging_data import pair_table
 from app.core.topology import SolveOptions, TopologyResult, solve_topology
 

@@ -15,7 +15,9 @@ from itertools import combinations
 
 import numpy as np
 
-from app.core import clock, synth, twr
+from app.core import clock, twr
+
+from tests.fixtures import synth
 from app.core.devicecal import DeviceCalibration, calibrate_devices
 
 NOISE_M = 0.03

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.core import scenarios
+from tests.fixtures import scenarios
 from app.core.acceptance import assess, survey_units
 from app.core.ranging_data import Survey
 from app.core.topology import SolveOptions, solve_topology

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from app.core import clock, synth, twr
+from app.core import clock, twr
+
+from tests.fixtures import synth
 from app.core.constants import WRAP_40
 from app.core.timestamps import low_bits
 from app.errors import InputError

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from app.core import covariance as cov
-from app.core import nls, scenarios
+from app.core import nls
+from tests.fixtures import scenarios
 from app.core.ranging_data import pair_table
 
 

@@ -5,7 +5,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from app.core import device_offsets, scenarios
+from app.core import device_offsets
+
+from tests.fixtures import scenarios
 from app.core.topology import SolveOptions, solve_topology
 
 

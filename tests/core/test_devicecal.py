@@ -3,7 +3,9 @@ mean <= 7 mm and 3-sigma <= 0.10 m (smaller sample than ``make bench``, same tar
 
 import numpy as np
 
-from app.core import synth, twr
+from app.core import twr
+
+from tests.fixtures import synth
 from app.core.bias import bias_m
 from app.core.constants import SPEED_OF_LIGHT_AIR_M_S as C
 from app.core.defaults import BiasCoefficients

@@ -4,7 +4,9 @@ Carlo of the eq. 17 estimator."""
 import numpy as np
 import pytest
 
-from app.core import heatmap, localize, scenarios
+from app.core import heatmap, localize
+
+from tests.fixtures import scenarios
 from app.core.topology import SolveOptions, solve_topology
 from app.errors import InputError
 

@@ -7,7 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core import hwdelay, synth, twr
+from app.core import hwdelay, twr
+
+from tests.fixtures import synth
 from app.core.bias import bias_m
 from app.core.constants import SPEED_OF_LIGHT_AIR_M_S as C
 from app.core.constants import TICK_S

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from app.core import revisit as rv
-from app.core import scenarios
+from tests.fixtures import scenarios
 
 SIGMA_M = 0.01  # a link's mean range (hundreds of ranges averaged)
 POS_SIGMA_M = 0.005  # the stored positions' uncertainty

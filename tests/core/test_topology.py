@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from app.core import scenarios
+from tests.fixtures import scenarios
 from app.core.ranging_data import RangeData, Survey
 from app.core.topology import SolveOptions, solve_topology
 from app.errors import CalibrationError, InputError

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from app.core import scenarios
+from tests.fixtures import scenarios
 from app.core.topology import SolveOptions, solve_topology
 from app.core.topology_io import read_result, result_from_dict, result_to_dict, write_result
 from app.errors import InputError

@@ -5,7 +5,9 @@ simulator's truth."""
 import numpy as np
 import pytest
 
-from app.core import links, scenarios
+from app.core import links
+
+from tests.fixtures import scenarios
 from app.core.ranging_data import RangeData, canonical
 from app.core.topology import SolveOptions, solve_topology
 from app.errors import InputError

@@ -1,6 +1,6 @@
 """TWR equations against the physical exchange generator and an independent scalar replica.
 
-The generator (app.core.synth) simulates clocks, hardware delays and wrap; the closed-form
+The generator (tests.fixtures.synth) simulates clocks, hardware delays and wrap; the closed-form
 error models of eq. 3, 4, 7, 11 and 12 must predict what it produces. Both are independent,
 so agreement checks both.
 """
@@ -10,7 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core import clock, synth, twr
+from app.core import clock, twr
+
+from tests.fixtures import synth
 from app.core.constants import SPEED_OF_LIGHT_AIR_M_S as C
 from app.core.constants import TICK_S, WRAP_40
 from app.core.timestamps import low_bits

@@ -1,7 +1,7 @@
 """Every wizard page drawn at a given window size with realistic data, saved as PNG, with its
 readability problems (tests.gui.readability).
 
-The data come from a solved synthetic hall (app.core.scenarios.hall: 8 anchors, 10 tag stops
+The data come from a solved synthetic hall (tests.fixtures.scenarios.hall: 8 anchors, 10 tag stops
 of one tag, NLOS outliers, 4 surveyed corners): the topology page gets the relative solve,
 the uncertainty page the aligned solve and its map, exactly as the background solver hands
 them over. The wizard runs in simulated mode (the longer "simulated technician" texts) but
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pyqtgraph as pg
 
-from app.core import scenarios
+from tests.fixtures import scenarios
 from app.core.flow import DeviceCal, PageId
 from app.gui.context import SolveOutcome
 from app.workflow import solver

@@ -1,6 +1,6 @@
 """The wizard never says "commissioned" for a survey that contradicts the ranges.
 
-The verdicts come from real solves of a synthetic hall (app.core.scenarios) with its survey
+The verdicts come from real solves of a synthetic hall (tests.fixtures.scenarios) with its survey
 as measured, with two rows swapped, and with one cell mistyped; the wizard shows them
 through the same SolveOutcome path as its background solves.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.core import scenarios
+from tests.fixtures import scenarios
 from app.core.flow import PageId, Verdict
 from app.core.ranging_data import Survey
 from app.gui.context import SolveOutcome

@@ -9,7 +9,9 @@ import pytest
 from PySide6.QtCore import QPointF
 from PySide6.QtGui import QColor, QImage
 
-from app.core import floorplan, scenarios
+from app.core import floorplan
+
+from tests.fixtures import scenarios
 from app.workflow import solver
 
 

@@ -20,7 +20,7 @@ TRUE_DELAYS_NS = {"A": 0.8, "B": -0.4, "C": 0.3, "D": -0.6}
 @lru_cache(maxsize=1)
 def result_doc() -> dict:
     """A real solve result (hall scenario, 8 anchors) as its JSON document."""
-    from app.core import scenarios
+    from tests.fixtures import scenarios
     from app.core.topology import SolveOptions, solve_topology
     from app.core.topology_io import result_to_dict
 

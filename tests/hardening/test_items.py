@@ -246,7 +246,7 @@ def test_9_every_csv_writer_neutralises_formula_text_and_keeps_numbers(tmp_path)
 # --- 10: one survey check for every command -------------------------------------------------
 @pytest.mark.parametrize("unit,scale", [("mm", 1000.0)])
 def test_10_solve_refuses_a_survey_in_mm_or_cm_like_commission(tmp_path, unit, scale):
-    from app.core import scenarios
+    from tests.fixtures import scenarios
     from app.workflow.ranges import write_ranges_csv
 
     sc = scenarios.hall(8, nlos_fraction=0.0)
@@ -377,7 +377,7 @@ def test_low_input_sizes_are_capped_and_devices_are_not_read(tmp_path):
 @pytest.mark.parametrize("cell,column", [("1e308", "range_m"), ("nan", "range_m"),
                                          ("1e200", "std_m"), ("-0.1", "std_m"), ("1e308", "rssi_dbm")])
 def test_low_absurd_range_rows_are_refused_naming_the_column(tmp_path, cell, column):
-    from app.core import scenarios
+    from tests.fixtures import scenarios
     from app.workflow.ranges import write_ranges_csv
 
     sc = scenarios.hall(6, nlos_fraction=0.0)

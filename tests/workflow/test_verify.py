@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.core import scenarios
+from tests.fixtures import scenarios
 from app.errors import InputError
 from app.workflow import verify
 from app.workflow.solver import solve
