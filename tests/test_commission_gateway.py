@@ -123,3 +123,38 @@ def test_a_gateway_that_hears_nobody_is_one_clear_line(tmp_path):
     last = proc.stderr.strip().splitlines()[-1]
     assert "GW hears no ranging device" in last and "radio range" in last
     assert "Traceback" not in proc.stderr
+
+
+def test_a_site_with_two_anchors_and_a_listener_on_usb(tmp_path):
+    """Eight of ten anchors and the tag radio-only, two anchors and a listener on USB (another
+    hall than the shipped one): the USB anchors range by command, the others are switched on
+    and off by the technician; the same quality and every radio-only device written."""
+    from app.core.site import site_to_json
+    from tests.link.simhelp import installation_site
+
+    site = installation_site(11)
+    site_path, survey = tmp_path / "site.json", tmp_path / "survey.csv"
+    site_path.write_text(json.dumps(site_to_json(site)))
+    surveyed = ("A1", "A4", "A6", "A9")
+    survey.write_text("id,x,y,z\n" + "".join(
+        "{},{:.3f},{:.3f},{:.3f}\n".format(d, *site.device(d).position_m) for d in surveyed))
+    out, db = tmp_path / "out", tmp_path / "db.sqlite"
+    proc = run_uwbc("commission", "--simulate", site_path, "--survey", survey, "-o", out,
+                    "--db", db, *FAST, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads((out / "result.json").read_text())
+    inside = total = 0
+    for d in doc["devices"]:
+        if d["role"] != "anchor":
+            continue
+        err = np.array(d["position"]) - np.array(site.device(d["id"]).position_m)
+        inside += int(np.sum(np.abs(err) <= 3 * np.sqrt(np.diag(np.array(d["covariance"])))))
+        total += 3
+        if d["id"] not in surveyed:
+            assert math.hypot(err[0], err[1]) < 0.10 and float(np.linalg.norm(err)) < 0.25, d["id"]
+    assert inside >= 0.9 * total, (inside, total)
+    rows = {r["device"]: r for r in _rows(out / "over_air.csv")}
+    assert set(rows) == {d.id for d in site.devices if not d.usb}
+    assert all(r["ok"] == "1" for r in rows.values()), rows
+    run_check = {"db": db, "site": site}
+    test_every_hardware_delay_is_stored_within_0_1_ns(run_check)
