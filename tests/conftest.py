@@ -41,18 +41,11 @@ def _qt_objects_die_in_their_test(request):
     yield
     import sys
 
-    if "PySide6.QtWidgets" not in sys.modules:
-        return
-    from PySide6.QtCore import QCoreApplication, QEvent
-    from PySide6.QtWidgets import QApplication
-
-    app = QApplication.instance()
-    if app is None or "qtbot" not in request.fixturenames:
+    if "qtbot" not in request.fixturenames or "PySide6.QtWidgets" not in sys.modules:
         return
     import gc
 
-    QCoreApplication.sendPostedEvents(None, QEvent.Type.DeferredDelete)  # deleteLater'd ones
-    gc.collect()
+    gc.collect()  # no forced deletion of Qt objects here: module-scoped wizards live on
 
 
 KNOWN_FAILING = {
