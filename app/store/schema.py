@@ -7,6 +7,7 @@ sqlite3 backup API first. Applied migration files are never edited: changes are 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import re
@@ -151,7 +152,17 @@ def backup_path(path: Path, old_version: int) -> Path:
 
 
 def backup_database(conn: sqlite3.Connection, path: Path, old_version: int) -> Path:
-    """Copy the open database (committed state, WAL included) to a new backup file beside it."""
+    """Copy the open database (committed state, WAL included) to a backup file beside it.
+
+    One backup per source schema version and content: when a backup of ``old_version`` with
+    the same content already exists (a migration that failed and is retried), it is reused
+    instead of writing another full copy. A backup is never deleted or overwritten.
+    """
+    same = _identical_backup(conn, path, old_version)
+    if same is not None:
+        log.info("%s (schema version %d) is unchanged since its backup %s; reusing it",
+                 path, old_version, same)
+        return same
     target = backup_path(path, old_version)
     dest = sqlite3.connect(str(target))
     try:
@@ -161,6 +172,49 @@ def backup_database(conn: sqlite3.Connection, path: Path, old_version: int) -> P
         dest.close()
     log.info("backed up %s (schema version %d) to %s", path, old_version, target)
     return target
+
+
+def content_digest(conn: sqlite3.Connection) -> str:
+    """SHA-256 of a database's content: schema version, schema SQL and every table's rows.
+
+    Independent of the file's layout (page order, journal mode, change counters), so a backup
+    and the database it was copied from have the same digest while they hold the same data.
+    """
+    h = hashlib.sha256()
+    h.update(f"user_version={user_version(conn)};".encode())
+    objects = conn.execute("SELECT type, name, tbl_name, sql FROM sqlite_schema "
+                           "ORDER BY type, name").fetchall()
+    for obj in objects:
+        h.update(repr(obj).encode())
+        if obj[0] == "table":
+            quoted = obj[1].replace('"', '""')
+            for row in conn.execute(f'SELECT * FROM "{quoted}"'):  # b-tree (key) order
+                h.update(repr(row).encode())
+    return h.hexdigest()
+
+
+def _identical_backup(conn: sqlite3.Connection, path: Path, old_version: int) -> Path | None:
+    """An existing backup of ``path`` at ``old_version`` holding exactly its content, or None."""
+    prefix = f"{path.name}.v{old_version}."
+    pages = conn.execute("PRAGMA page_count").fetchone()[0]
+    size = pages * conn.execute("PRAGMA page_size").fetchone()[0]
+    candidates = [b for b in backups_of(path) if b.name.startswith(prefix) and b.stat().st_size == size]
+    if not candidates:
+        return None
+    digest = content_digest(conn)
+    for b in candidates:
+        try:
+            other = sqlite3.connect(b.resolve().as_uri() + "?mode=ro&immutable=1", uri=True)
+        except sqlite3.Error:
+            continue
+        try:
+            if content_digest(other) == digest:
+                return b
+        except sqlite3.Error as exc:  # a damaged backup is never reused
+            log.warning("backup %s cannot be read (%s); writing a new one", b, exc)
+        finally:
+            other.close()
+    return None
 
 
 def backups_of(path: Path) -> list[Path]:

@@ -74,6 +74,7 @@ def _baseline(name: str) -> float:
                 "survey": "id,x,y,z,std_m\n" + "".join(",".join(r) + "\n" for r in fuzzing.SURVEY_ROWS),
                 "ports_file": "A1 /dev/ttyACM0\nA2 /dev/ttyACM1\n"}[name]
     reps = 5
+    check(case)  # warm-up: imports and caches are not part of the baseline
     t0 = time.perf_counter()
     for _ in range(reps):
         check(case)
@@ -84,15 +85,19 @@ def main() -> int:
     names = sorted(fuzzing.FORMATS)
     wanted = [a for a in sys.argv[1:] if a in names]
     bad = 0
-    print(f"{'format':<17}{'cases':>7}{'mean/base':>11}{'worst/base':>12}{'mem +MB':>9}  result")
+    print(f"{'format':<17}{'cases':>7}{'mean/base':>11}{'worst/base':>12}{'mem +MB':>9}"
+          f"{'ms/case':>9}{'worst ms':>10}{'wall s':>8}  result")
     for name in wanted or names:
         base = _baseline(name)
         rss0 = _maxrss_mb()
+        t0 = time.perf_counter()
         n, mean, worst, failures = _run(name, CASES)
+        wall_s = time.perf_counter() - t0
         grew = _maxrss_mb() - rss0
         ok = not failures and n >= CASES and worst / base < SLOW_RATIO
         bad += not ok
-        print(f"{name:<17}{n:>7}{mean / base:>11.2f}{worst / base:>12.1f}{grew:>9.1f}  "
+        print(f"{name:<17}{n:>7}{mean / base:>11.2f}{worst / base:>12.1f}{grew:>9.1f}"
+              f"{mean * 1e3:>9.2f}{worst * 1e3:>10.1f}{wall_s:>8.0f}  "
               f"{'ok' if ok else 'FAILED'}", flush=True)
         for f in failures:
             print(f"    {f}")
