@@ -10,6 +10,7 @@ from pathlib import Path
 from app.core.outputs import check_output, csv_row
 from app.store import CalibrationStore, default_db_path
 from app.store.listing import COLUMNS, DeviceRow, device_table
+from app.store.opening import writable
 
 _TABLE = (("id", "id"), ("eui", "EUI-64"), ("role", "role"), ("uwb_config", "configuration"),
           ("hw_delay_ns", "hw delay [ns]"), ("a4_m", "a4 [m]"), ("clock_ppm", "clock [ppm]"),
@@ -92,7 +93,10 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f"no devices (no calibration database at {path} yet)")
         return 0
-    with CalibrationStore(path) as store:
+    # A database this user may not write (or in a folder they may not write) is listed and
+    # exported read-only: nothing is created beside it and nothing in it changes.
+    read_only = args.import_file is None and not writable(path)
+    with CalibrationStore(path, read_only=read_only) as store:
         if args.import_file is not None:
             report = store.import_calibrations(args.import_file)
             for line in report.lines():

@@ -57,7 +57,7 @@ class StoreBase:
 
     def __init__(self, path: Path | str | None = None, *, create: bool = True,
                  busy_timeout_s: float = 30.0, migrations_dir: Path | None = None,
-                 full_check: bool | None = None):
+                 full_check: bool | None = None, read_only: bool = False):
         self.path = Path(path).expanduser() if path is not None else default_db_path()
         self.busy_timeout_s = float(busy_timeout_s)
         self._migrations = schema.load_migrations(migrations_dir or schema.CALIBRATION_DB)
@@ -67,7 +67,12 @@ class StoreBase:
         self._all_lock = threading.Lock()
         self._closed = False
         self.backup: Path | None = None  # made by this open, before migrating
-        self._open(create, full_check)
+        self.read_only = bool(read_only)
+        self._memory: sqlite3.Connection | None = None  # read-only copy of an older schema
+        if self.read_only:
+            self._open_read_only(full_check)
+        else:
+            self._open(create, full_check)
 
     # -- opening ----------------------------------------------------------------------------
     def _open(self, create: bool, full_check: bool | None) -> None:
@@ -101,6 +106,36 @@ class StoreBase:
             self.close()
             raise
 
+    def _open_read_only(self, full_check: bool | None) -> None:
+        """Open for reading only: nothing is written in the file or beside it.
+
+        A database of an older schema is copied into memory and migrated there, so the
+        queries of the current schema work on it while the file stays as it is.
+        """
+        path = self.path
+        if path.is_dir():
+            raise StoreError(f"calibration database {path} is a folder, not a file. Way out: "
+                             f"give a file name with --db PATH.")
+        if not (path.exists() and path.stat().st_size > 0):
+            raise StoreError(f"no calibration database at {path}")
+        version = opening.check_existing(path, self.head_version, full_check)
+        try:
+            conn = self._conn()
+            if version < self.head_version:
+                memory = sqlite3.connect(":memory:", isolation_level=None, check_same_thread=False)
+                conn.backup(memory)
+                self._memory = memory
+                schema.apply_migrations(memory, self._migrations, path)
+                memory.execute("PRAGMA foreign_keys = ON")
+                log.info("calibration database %s (schema %d) read through a copy migrated in "
+                         "memory; the file is not changed", path, version)
+        except sqlite3.Error as exc:
+            self.close()
+            raise self._store_error(exc) from None
+        except BaseException:
+            self.close()
+            raise
+
     @staticmethod
     def _has_tables(conn: sqlite3.Connection) -> bool:
         return conn.execute("SELECT count(*) FROM sqlite_schema").fetchone()[0] > 0
@@ -121,9 +156,14 @@ class StoreBase:
         """This thread's connection (sqlite3 objects are never shared between threads)."""
         if self._closed:
             raise StoreError(f"calibration database {self.path} is closed")
+        if self._memory is not None:
+            return self._memory  # one in-memory copy; a read-only listing has one thread
         conn = getattr(self._local, "conn", None)
         if conn is None:
-            conn = opening.connect(self.path, busy_timeout_s=self.busy_timeout_s)
+            if self.read_only:
+                conn = opening.connect_read_only(self.path, busy_timeout_s=self.busy_timeout_s)
+            else:
+                conn = opening.connect(self.path, busy_timeout_s=self.busy_timeout_s)
             self._local.conn = conn
             with self._all_lock:
                 # close the connections of threads that have ended (short-lived GUI workers)
@@ -166,6 +206,9 @@ class StoreBase:
         self._closed = True
         with self._all_lock:
             conns, self._all = self._all, []
+        if self._memory is not None:
+            conns.append((threading.current_thread(), self._memory))
+            self._memory = None
         for _, conn in conns:
             try:
                 conn.close()

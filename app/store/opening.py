@@ -9,6 +9,7 @@ the checks read the header with plain file I/O and open SQLite read-only and ``i
 from __future__ import annotations
 
 import logging
+import os
 import sqlite3
 import struct
 from dataclasses import dataclass
@@ -199,6 +200,40 @@ def connect(path: Path, *, busy_timeout_s: float, synchronous: str = "FULL") -> 
         conn.execute("PRAGMA foreign_keys = ON")
         conn.execute(f"PRAGMA busy_timeout = {int(busy_timeout_s * 1000)}")
         conn.execute(f"PRAGMA synchronous = {synchronous}")
+    except sqlite3.Error:
+        conn.close()
+        raise
+    return conn
+
+
+def writable(path: Path) -> bool:
+    """True when this user may write the database file and create files beside it."""
+    return os.access(path, os.W_OK) and os.access(path.parent, os.W_OK)
+
+
+def read_only_uri(path: Path) -> str:
+    """The SQLite URI of a read-only connection that writes nothing beside ``path``.
+
+    ``mode=ro`` always. ``immutable=1`` (no lock, no ``-wal`` / ``-shm``) when nobody can be
+    writing in WAL mode: the folder is not writable (no ``-wal`` can be created there), or the
+    file is not writable and has no ``-wal``. Otherwise a writer may be at work and the
+    connection reads through its ``-wal`` like any reader.
+    """
+    folder_writable = os.access(path.parent, os.W_OK)
+    file_writable = os.access(path, os.W_OK)
+    uri = path.resolve().as_uri() + "?mode=ro"
+    if not folder_writable or (not file_writable and not wal_file(path).exists()):
+        uri += "&immutable=1"
+    return uri
+
+
+def connect_read_only(path: Path, *, busy_timeout_s: float) -> sqlite3.Connection:
+    """A read-only connection (see :func:`read_only_uri`) in autocommit mode."""
+    conn = sqlite3.connect(read_only_uri(path), uri=True, timeout=busy_timeout_s,
+                           isolation_level=None, check_same_thread=False)
+    try:
+        conn.execute("PRAGMA foreign_keys = ON")
+        conn.execute(f"PRAGMA busy_timeout = {int(busy_timeout_s * 1000)}")
     except sqlite3.Error:
         conn.close()
         raise

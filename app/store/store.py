@@ -38,6 +38,9 @@ class CalibrationStore(CalibrationsMixin, SitesMixin, TransferMixin, ProgressMix
     path : database file; None for :func:`default_db_path`
     create : create the file if it does not exist (otherwise StoreError)
     busy_timeout_s : how long a writer waits for another one before giving up
+    read_only : open for reading only (``mode=ro``, ``immutable`` when nobody can be writing):
+        no ``-wal`` / ``-shm`` beside the file, no backup, no migration of the file (an older
+        schema is migrated in a copy in memory); for listing a database the user may not write
 
     Opening checks the file (refusing a damaged, foreign or newer one untouched), switches it
     to WAL, backs it up and migrates it to the current schema. Every thread that calls a

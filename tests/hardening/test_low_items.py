@@ -70,3 +70,97 @@ def test_low_a_database_changed_between_retries_gets_a_backup_of_its_new_content
         counts.append(conn.execute("SELECT count(*) FROM devices").fetchone()[0])
         conn.close()
     assert counts == [2, 1]  # newest first
+
+
+# --- listing a database the user may not write -----------------------------------------------
+def _deny_writes_under(monkeypatch, folder):
+    """Permission bits do not bind root: make the app see ``folder`` as not writable too."""
+    if os.geteuid() != 0:
+        return
+    real = os.access
+
+    def access(path, mode, *a, **kw):
+        p = os.path.abspath(os.fspath(path))
+        if mode & os.W_OK and (p == str(folder) or p.startswith(str(folder) + os.sep)):
+            return False
+        return real(path, mode, *a, **kw)
+
+    monkeypatch.setattr(os, "access", access)
+
+
+def _snapshot(folder):
+    """What a read-only listing must leave exactly as it was: names, bytes, folder mtime."""
+    return (os.stat(folder).st_mtime_ns,
+            {p.name: p.read_bytes() for p in sorted(folder.iterdir())})
+
+
+@pytest.fixture
+def fleet_db(tmp_path):
+    folder = tmp_path / "fleet"
+    folder.mkdir()
+    path = folder / "cal.db"
+    with CalibrationStore(path) as store:
+        store.upsert_device("70B3D5B1E0000001", short_id="A1", role="anchor")
+        store.upsert_device("70B3D5B1E0000002", short_id="A2", role="anchor")
+    yield folder, path
+    os.chmod(folder, 0o755)
+    if path.exists():
+        os.chmod(path, 0o644)
+
+
+def _listed_ids(out):
+    import csv
+
+    return sorted(r["id"] for r in csv.DictReader(out.splitlines()))
+
+
+def test_low_listing_a_read_only_database_creates_nothing_beside_it(fleet_db, monkeypatch):
+    folder, path = fleet_db
+    os.chmod(path, stat.S_IRUSR | stat.S_IRGRP | stat.S_IROTH)
+    _deny_writes_under(monkeypatch, path)
+    before = _snapshot(folder)
+    rc, out, err = call_uwbc("devices", "--csv", "--db", path)
+    assert rc == 0, err
+    assert _listed_ids(out) == ["A1", "A2"]
+    assert _snapshot(folder) == before  # no -wal / -shm, not even for a moment
+
+
+def test_low_a_database_in_a_read_only_folder_is_listed_and_exported(fleet_db, tmp_path,
+                                                                      monkeypatch):
+    folder, path = fleet_db
+    os.chmod(folder, 0o555)
+    _deny_writes_under(monkeypatch, folder)
+    before = _snapshot(folder)
+    rc, out, err = call_uwbc("devices", "--csv", "--db", path)
+    assert rc == 0, err
+    assert _listed_ids(out) == ["A1", "A2"]
+    export = tmp_path / "fleet.json"
+    rc, _, err = call_uwbc("devices", "--export", export, "--db", path)
+    assert rc == 0, err
+    import json
+
+    assert sorted(d["short_id"] for d in json.loads(export.read_text())["devices"]) == ["A1", "A2"]
+    assert _snapshot(folder) == before
+
+
+def test_low_an_older_schema_in_a_read_only_folder_is_listed_without_changing_it(tmp_path,
+                                                                                  monkeypatch):
+    from tests.store.test_migrations import make_fixture
+
+    folder = tmp_path / "old"
+    folder.mkdir()
+    path = folder / "v1.db"
+    make_fixture(path, 1)  # device A1 at schema version 1
+    os.chmod(folder, 0o555)
+    try:
+        _deny_writes_under(monkeypatch, folder)
+        before = _snapshot(folder)
+        rc, out, err = call_uwbc("devices", "--csv", "--db", path)
+        assert rc == 0, err
+        assert _listed_ids(out) == ["A1"]
+        assert _snapshot(folder) == before
+        conn = sqlite3.connect(f"file:{path}?mode=ro&immutable=1", uri=True)
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == 1  # not migrated
+        conn.close()
+    finally:
+        os.chmod(folder, 0o755)
