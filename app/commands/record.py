@@ -35,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 #: Longest recording one command accepts [s] (one day).
 MAX_SECONDS = 86_400.0
+#: A recording stops when every port has been disconnected this long [s] (a re-plugged USB
+#: device is back well within it).
+ALL_PORTS_GONE_S = 5.0
 
 
 def _finish(*steps) -> None:
@@ -85,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
 
     spool = CsvSpool(out, inputs=[db_path, args.ports_file])
     rec = Recorder(ports, None, link_factory=lambda name: SerialLink(name, args.baud),
-                   progress=progress, should_stop=stop.is_set, sink=spool)
+                   progress=progress, should_stop=stop.is_set, sink=spool,
+                   all_gone_s=ALL_PORTS_GONE_S)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     sid = None
     writer = None
@@ -114,9 +118,18 @@ def run(args: argparse.Namespace) -> int:
         _finish(rec.close, lambda: spool.finish() if opened else spool.discard(),
                 writer.close if writer is not None else None,
                 (lambda: store.end_session(sid, received=rec.exchanges, lost=rec.lost,
-                                           meta={"ports_summary": rec.summary()}))
+                                           meta={"ports_summary": rec.summary(),
+                                                 **({"stopped": "every port lost",
+                                                     "all_ports_lost_at_s": rec.all_gone}
+                                                    if rec.all_gone is not None else {})}))
                 if sid is not None else None,
                 store.close)
+    if rec.all_gone is not None:
+        print(f"uwbc record: every port lost its device ({len(ports)} of {len(ports)} "
+              f"disconnected at {rec.all_gone:.1f} s, none back within {ALL_PORTS_GONE_S:.0f} s): "
+              f"recording stopped early; kept {rec.exchanges} exchanges in {out} ({spool.rows} "
+              f"rows) and session {sid} in {store.path}", file=sys.stderr)
+        return 3
     how = "interrupted; " if stop.is_set() else ""
     print(f"uwbc record: {how}{rec.exchanges} exchanges ({rec.reports} reports) from {len(ports)} "
           f"port(s); lost {rec.lost} events; wrote {out} ({spool.rows} rows); session {sid} in "

@@ -149,13 +149,16 @@ class Recorder:
     device_rate : device seconds per host second for the ``measured_s`` of each row
         (app/link/devtime.py): 1 for real devices, a simulation's speed; None: estimated
         from the heartbeats.
+    all_gone_s : when every port has been disconnected this long [s], :meth:`run` stops
+        early and sets :attr:`all_gone` (None: run on, waiting for reconnects).
     """
 
     def __init__(self, ports: list[str], journal=None, *, link_factory=SerialLink,
                  queue_size: int = 50_000, progress: Callable[[Progress], None] | None = None,
                  should_stop: Callable[[], bool] | None = None, clock=time.monotonic,
                  batch: int = 2000, sink: Callable[[dict], None] | None = None,
-                 window_s: float = 30.0, device_rate: float | None = 1.0) -> None:
+                 window_s: float = 30.0, device_rate: float | None = 1.0,
+                 all_gone_s: float | None = None) -> None:
         if not ports:
             raise ValueError("no port to record from")
         self.ports = list(dict.fromkeys(ports))
@@ -174,6 +177,10 @@ class Recorder:
         self.events = 0
         self._last_progress = 0.0
         self._last_count = 0
+        self.all_gone_s = all_gone_s
+        #: Seconds into the recording when every port was found gone for good, else None.
+        self.all_gone: float | None = None
+        self._gone_since: float | None = None
 
     # --- set-up ------------------------------------------------------------------------
     def open(self, identify: bool = True) -> dict[str, P.Info]:
@@ -219,6 +226,25 @@ class Recorder:
         while self.clock() < deadline and not self.should_stop():
             self.poll(min(0.2, max(0.0, deadline - self.clock())))
             self._report()
+            if self._every_port_gone():
+                break
+
+    def _every_port_gone(self) -> bool:
+        """True (and :attr:`all_gone` set) once no port has been connected for all_gone_s."""
+        if self.all_gone_s is None:
+            return False
+        now = self.clock()
+        if any(s.connected for s in self.state.values()):
+            self._gone_since = None
+            return False
+        if self._gone_since is None:
+            self._gone_since = now
+        if now - self._gone_since < self.all_gone_s:
+            return False
+        self.all_gone = self._gone_since - self.t0
+        log.warning("every port (%d) disconnected at %.1f s and none came back in %.0f s: "
+                    "stopping", len(self.ports), self.all_gone, self.all_gone_s)
+        return True
 
     def poll(self, timeout: float) -> int:
         """Take one batch off the queue (waiting at most ``timeout``) and journal it."""

@@ -164,3 +164,68 @@ def test_low_an_older_schema_in_a_read_only_folder_is_listed_without_changing_it
         conn.close()
     finally:
         os.chmod(folder, 0o755)
+
+
+# --- record when the simulator (every device) dies --------------------------------------------
+def _wait_for(cond, timeout_s, what):
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def test_low_record_stops_with_exit_3_when_every_port_is_gone_and_keeps_the_recording(tmp_path):
+    import csv
+    import signal
+    import subprocess
+    import sys
+
+    from app.resources import DEMO_SITE
+    from tests.helpers import ROOT
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    ports = tmp_path / "ports.txt"
+    sim_log, rec_log = tmp_path / "simulate.log", tmp_path / "record.log"
+    db, out = tmp_path / "cal.db", tmp_path / "ex.csv"
+    with sim_log.open("w") as fh:
+        sim = subprocess.Popen([sys.executable, "-m", "app", "simulate", str(DEMO_SITE),
+                                "--ports-file", str(ports), "--port-dir", str(tmp_path / "dev")],
+                               stdout=fh, stderr=fh, env=env)
+    rec = None
+    try:
+        _wait_for(lambda: ports.exists() or sim.poll() is not None, 60, "the ports file")
+        assert sim.poll() is None, sim_log.read_text()
+        n_ports = len(ports.read_text().split("\n")) - 1
+        with rec_log.open("w") as fh:
+            rec = subprocess.Popen([sys.executable, "-m", "app", "record", "--ports-file",
+                                    str(ports), "--seconds", "600", "-o", str(out), "--db", str(db)],
+                                   stdout=fh, stderr=fh, env=env)
+        _wait_for(lambda: f"ports {n_ports}/{n_ports}" in rec_log.read_text()
+                  and " 0 exchanges" not in rec_log.read_text().splitlines()[-1]
+                  or rec.poll() is not None, 90, "recording progress")
+        assert rec.poll() is None, rec_log.read_text()
+        sim.send_signal(signal.SIGKILL)  # every device gone at once, no goodbye
+        sim.wait(30)
+        rec.wait(120)  # far less than the 600 s asked for
+    finally:
+        for p in (rec, sim):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    text = rec_log.read_text()
+    last = text.strip().splitlines()[-1]
+    assert rec.returncode == 3, text
+    assert one_line_error(last) and "every port lost its device" in last, last
+    assert str(out) in last
+    with out.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows
+    with CalibrationStore(db) as store:
+        (session,) = store.sessions(kind="record")
+        journaled = store.session_exchanges(session.id)
+    assert session.ended_at is not None and session.meta["stopped"] == "every port lost"
+    assert session.received == len(rows) and f"({len(rows)} rows)" in last
+    assert journaled and session.meta["all_ports_lost_at_s"] < 600
