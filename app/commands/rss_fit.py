@@ -84,6 +84,16 @@ def run(args: argparse.Namespace) -> int:
                        loss=args.loss, f_scale_m=args.f_scale_m)
     except InputError as exc:
         raise InputError(f"{args.input}: {exc}") from None
+    if not all(math.isfinite(v) for v in fit.std):
+        undetermined = ", ".join(k for k, v in zip(("a1", "a2", "a3", "a4"), fit.std)
+                                 if not math.isfinite(v))
+        if args.fix_shape:
+            raise InputError(f"{args.input}: {fit.n} sample: at least 2 are needed for the "
+                             f"uncertainty of a4")
+        raise InputError(f"{args.input}: the samples do not determine {undetermined} (the fit's "
+                         f"uncertainty is undefined: too few distinct RX levels inside the model's "
+                         f"slope); record at more distances or TX powers, or fit the offset only "
+                         f"(--fix-shape)")
     doc = fit.as_dict()
     doc.update({"channel": args.channel, "prf_mhz": args.prf, "loss": args.loss,
                 "fix_shape": bool(args.fix_shape),
