@@ -47,7 +47,9 @@ def _qt_objects_die_in_their_test(request):
     from PySide6.QtWidgets import QApplication
 
     app = QApplication.instance()
-    if app is None or not (app.topLevelWidgets() or "qtbot" in request.fixturenames):
+    if not isinstance(app, QApplication):  # none, or a QGuiApplication (a PNG was rendered)
+        return
+    if not (app.topLevelWidgets() or "qtbot" in request.fixturenames):
         return
     import gc
 

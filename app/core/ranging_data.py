@@ -196,26 +196,22 @@ def canonical(data: RangeData) -> RangeData:
 
 
 def read_ranges(path: str, tags: str = DEFAULT_TAGS_GLOB) -> RangeData:
-    """Read a ranges CSV ``from,to,range_m[,std_m,rssi_dbm]``.
+    """Read a ranges CSV ``from,to,range_m[,std_m,rssi_dbm]``, row by row (bounded memory:
+    app/core/ranges_csv.py).
 
     Raises :class:`InputError` naming file, row, line and column for NaN, infinite,
     negative or zero ranges, self-ranges and bad standard deviations.
     """
-    table = read_csv(path, RANGE_COLUMNS, what="ranges")
-    return _ranges_from_table(table, tags)
+    from app.core.ranges_csv import stream_ranges
+
+    return stream_ranges(path, tags)
 
 
 def parse_ranges(text: str, tags: str = DEFAULT_TAGS_GLOB, source: str = "<ranges>") -> RangeData:
     """Parse ranges CSV text; see :func:`read_ranges`."""
-    return _ranges_from_table(parse_csv(text, RANGE_COLUMNS, source=source, what="ranges"), tags)
+    from app.core.ranges_csv import parse_ranges_text
 
-
-def _ranges_from_table(table: Table, tags: str) -> RangeData:
-    m = len(table)
-    std = table["std_m"] if "std_m" in table else np.full(m, np.nan)
-    rssi = table["rssi_dbm"] if "rssi_dbm" in table else np.full(m, np.nan)
-    return RangeData.from_rows(table["from"], table["to"], table["range_m"], std, rssi,
-                               tags=tags, source=table.path, lines=table.lines)
+    return parse_ranges_text(text, source, tags)
 
 
 @dataclass(frozen=True, eq=False)

@@ -15,7 +15,7 @@ import math
 import os
 import stat
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from app.errors import InputError
 
@@ -63,6 +63,53 @@ def read_bytes(path: str | os.PathLike[str], what: str = "file",
         raise InputError(f"{p}: cannot read ({exc.strerror})") from None
     finally:
         os.close(fd)
+
+
+def iter_lines(path: str | os.PathLike[str], what: str = "file",
+               max_bytes: int = MAX_TEXT_BYTES) -> Iterator[str]:
+    """The lines of a regular text file one at a time (ends kept), never all in memory.
+
+    The same promises as :func:`read_text`: a regular file of at most ``max_bytes``, UTF-8
+    (a BOM at the start dropped) without NUL bytes; InputError naming the file and line.
+    Lines end at ``\\n`` only, as :func:`read_text` followed by ``str.splitlines(True)``
+    on ``\\n`` would give.
+    """
+    p = Path(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{p}: is a directory, expected a {what}") from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read ({exc.strerror})") from None
+    with os.fdopen(fd, "rb", buffering=1 << 20) as fh:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise InputError(f"{p}: is a directory, expected a {what}")
+        if not stat.S_ISREG(st.st_mode):
+            raise InputError(f"{p}: not a regular file (a device or pipe), expected a {what}")
+        if st.st_size > max_bytes:
+            raise InputError(f"{p}: {st.st_size} bytes, larger than the {max_bytes} a {what} "
+                             "may have")
+        total = 0
+        try:
+            for number, raw in enumerate(fh, start=1):
+                total += len(raw)
+                if total > max_bytes:
+                    raise InputError(f"{p}: larger than the {max_bytes} bytes a {what} may have")
+                if number == 1 and raw.startswith(b"\xef\xbb\xbf"):
+                    raw = raw[3:]
+                try:
+                    line = raw.decode("utf-8")
+                except UnicodeDecodeError:
+                    raise InputError(f"{p}: line {number}: not a text {what} (bytes that are "
+                                     "not UTF-8)") from None
+                if "\0" in line:
+                    raise InputError(f"{p}: line {number}: not a text {what} (a NUL byte)")
+                yield line
+        except OSError as exc:
+            raise InputError(f"{p}: cannot read ({exc.strerror})") from None
 
 
 def decode_text(data: bytes, source: str, what: str = "text file") -> str:

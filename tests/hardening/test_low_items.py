@@ -229,3 +229,36 @@ def test_low_record_stops_with_exit_3_when_every_port_is_gone_and_keeps_the_reco
     assert session.ended_at is not None and session.meta["stopped"] == "every port lost"
     assert session.received == len(rows) and f"({len(rows)} rows)" in last
     assert journaled and session.meta["all_ports_lost_at_s"] < 600
+
+
+# --- a large ranges CSV is read in bounded memory --------------------------------------------
+def test_low_the_ranges_reader_needs_memory_for_its_arrays_not_for_the_text(tmp_path):
+    """Peak memory of reading 30,000 rows stays near the arrays it returns (it was ~12x)."""
+    import tracemalloc
+
+    import numpy as np
+
+    from app.core.ranging_data import read_ranges
+
+    rng = np.random.default_rng(3)
+    true = rng.uniform(1.0, 30.0, 30_000)
+    path = tmp_path / "ranges.csv"
+    with path.open("w", encoding="utf-8") as fh:
+        fh.write("from,to,range_m,std_m,rssi_dbm,note\n")
+        for k, r in enumerate(true):
+            fh.write(f"A{k % 8},T{k % 40},{r:.4f},{'0.05' if k % 3 == 0 else ''},"
+                     f"{-80 - k % 20},some free text kept in a column the solver ignores\n")
+    tracemalloc.start()
+    try:
+        data = read_ranges(str(path))
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    arrays = sum(a.nbytes for a in (data.from_index, data.to_index, data.range_m, data.std_m,
+                                    data.rssi_dbm, data.lines))
+    # the values are the file's, row by row
+    assert data.n_rows == 30_000 and np.allclose(data.range_m, np.round(true, 4))
+    assert data.lines[0] == 2 and data.lines[-1] == 30_001
+    assert np.isnan(data.std_m[1]) and data.std_m[0] == 0.05 and data.rssi_dbm[21] == -81
+    assert data.device_ids[data.from_index[9]] == "A1" and data.device_ids[data.to_index[41]] == "T1"
+    assert peak < 2.5 * arrays + 1e6, (peak, arrays, path.stat().st_size)
