@@ -5,6 +5,11 @@ line, never a traceback) and reports, per format, the cases run, the slowest cas
 mean time per case as a ratio to a baseline measured in the same run (reading and checking
 the unmodified valid document of that format), and the peak memory growth.
 ``UWBC_FUZZ_CASES`` changes the number of cases (default 10,000).
+
+The cases run in this process (each command's ``main()``, no interpreter start per case).
+A few cases per command-line format (``UWBC_FUZZ_E2E_CASES``, default 8) then run end to
+end: ``python -m app ...`` in a subprocess, so the real exit status and stderr are checked
+(logging set-up, interpreter exit, a traceback printed by Python itself).
 """
 
 from __future__ import annotations
@@ -19,6 +24,9 @@ from hypothesis import HealthCheck, given, settings
 from tests.hardening import fuzzing
 
 CASES = int(os.environ.get("UWBC_FUZZ_CASES", "10000"))
+E2E_CASES = int(os.environ.get("UWBC_FUZZ_E2E_CASES", "8"))
+#: Formats whose check runs a command line (fuzzing.call_uwbc): also run end to end.
+E2E_FORMATS = ("csv_pairs", "csv_rss_samples", "fleet_export", "heatmap_result", "result_json")
 #: A case slower than this many baseline cases is reported (bounded time).
 SLOW_RATIO = 2000.0
 
@@ -49,6 +57,36 @@ def _run(name: str, n: int) -> tuple[int, float, float, list[str]]:
 
     run()
     return len(times), sum(times) / max(len(times), 1), max(times, default=0.0), failures
+
+
+def _call_in_subprocess(*args: object) -> tuple[int, str, str]:
+    """``call_uwbc`` through a new interpreter: (exit status, stdout, stderr)."""
+    from tests.helpers import run_uwbc
+
+    proc = run_uwbc(*map(str, args), timeout=120)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+def _run_end_to_end(names: list[str]) -> int:
+    """E2E_CASES generated cases per command-line format in subprocesses; returns failures."""
+    bad = 0
+    in_process = fuzzing.call_uwbc
+    fuzzing.call_uwbc = _call_in_subprocess
+    try:
+        for name in names:
+            if name not in E2E_FORMATS or E2E_CASES <= 0:
+                continue
+            t0 = time.perf_counter()
+            n, _, worst, failures = _run(name, E2E_CASES)
+            ok = not failures and n >= E2E_CASES
+            bad += not ok
+            print(f"{name + ' (cli)':<17}{n:>7}{'':>11}{'':>12}{'':>9}{'':>9}{worst * 1e3:>10.1f}"
+                  f"{time.perf_counter() - t0:>8.0f}  {'ok' if ok else 'FAILED'}", flush=True)
+            for f in failures:
+                print(f"    {f}")
+    finally:
+        fuzzing.call_uwbc = in_process
+    return bad
 
 
 def _baseline(name: str) -> float:
@@ -101,6 +139,7 @@ def main() -> int:
               f"{'ok' if ok else 'FAILED'}", flush=True)
         for f in failures:
             print(f"    {f}")
+    bad += _run_end_to_end(wanted or names)
     return 1 if bad else 0
 
 
