@@ -71,8 +71,7 @@ def iter_lines(path: str | os.PathLike[str], what: str = "file",
 
     The same promises as :func:`read_text`: a regular file of at most ``max_bytes``, UTF-8
     (a BOM at the start dropped) without NUL bytes; InputError naming the file and line.
-    Lines end at ``\\n`` only, as :func:`read_text` followed by ``str.splitlines(True)``
-    on ``\\n`` would give.
+    Lines end at a line feed only, as in the text :func:`read_text` returns.
     """
     p = Path(path)
     try:

@@ -262,3 +262,79 @@ def test_low_the_ranges_reader_needs_memory_for_its_arrays_not_for_the_text(tmp_
     assert np.isnan(data.std_m[1]) and data.std_m[0] == 0.05 and data.rssi_dbm[21] == -81
     assert data.device_ids[data.from_index[9]] == "A1" and data.device_ids[data.to_index[41]] == "T1"
     assert peak < 2.5 * arrays + 1e6, (peak, arrays, path.stat().st_size)
+
+
+def _whole_text_ranges(text, source):
+    """The reader the streaming one replaced: every cell of the text parsed, then checked."""
+    from app.core.ranging_data import RANGE_COLUMNS, RangeData
+    from app.core.tables import parse_csv
+
+    t = parse_csv(text, RANGE_COLUMNS, source=source, what="ranges")
+    m = len(t)
+    nan = [float("nan")] * m
+    return RangeData.from_rows(t["from"], t["to"], t["range_m"],
+                               t["std_m"] if "std_m" in t else nan,
+                               t["rssi_dbm"] if "rssi_dbm" in t else nan,
+                               source=t.path, lines=t.lines)
+
+
+def test_low_the_streaming_ranges_reader_agrees_with_the_whole_text_reader(tmp_path):
+    """On generated damaged files: the same arrays, or both refuse naming the file."""
+    import numpy as np
+    from hypothesis import HealthCheck, given, settings
+
+    from app.core.ranging_data import read_ranges
+    from tests.hardening import fuzzing
+
+    path = tmp_path / "ranges.csv"
+
+    @settings(max_examples=80, deadline=None, derandomize=True, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(text=fuzzing.strategy("csv_ranges"))
+    def run(text):
+        path.write_text(text, encoding="utf-8")
+        try:
+            old = _whole_text_ranges(text.lstrip("\ufeff"), str(path))
+        except ValueError as exc:  # InputError
+            old = exc
+        try:
+            new = read_ranges(str(path))
+        except ValueError as exc:
+            assert isinstance(old, Exception), (text, str(exc))
+            assert one_line_error(str(exc)) and str(path) in str(exc)
+            return
+        assert not isinstance(old, Exception), (text, str(old))
+        assert new.device_ids == old.device_ids
+        for name in ("from_index", "to_index", "range_m", "std_m", "rssi_dbm", "lines"):
+            assert np.array_equal(getattr(new, name), getattr(old, name), equal_nan=True), name
+
+    run()
+
+
+@pytest.mark.parametrize("data,where", [
+    (b"from,to,range_m\nA1,A2,5.0\nA1,A3,\xff\n", "line 3: not a text"),
+    (b"from,to,range_m\nA1,A2,5.0\nA1,A3,4\x00\n", "line 3: not a text"),
+    (b"from,to,range_m\nA1,A2,5.0\nA1,A3\n", "row 2 (line 3), column 'range_m': row has 2 cells"),
+    (b"from,to,range_m\nA1,A2,5.0\nA1,,4\n", "row 2 (line 3), column 'to': empty cell"),
+    (b"", "empty file"),
+])
+def test_low_the_streaming_ranges_reader_names_file_row_line_and_column(tmp_path, data, where):
+    from app.core.ranging_data import read_ranges
+    from app.errors import InputError
+
+    path = tmp_path / "ranges.csv"
+    path.write_bytes(data)
+    with pytest.raises(InputError) as exc:
+        read_ranges(str(path))
+    assert one_line_error(str(exc.value)) and str(exc.value).startswith(f"{path}: ")
+    assert where in str(exc.value)
+
+
+def test_low_the_streaming_ranges_reader_drops_a_bom_and_keeps_line_numbers(tmp_path):
+    from app.core.ranging_data import read_ranges
+
+    path = tmp_path / "ranges.csv"
+    path.write_bytes(b"\xef\xbb\xbffrom,to,range_m,std_m\n\nA1,A2,5.0,\nA2,A3,4.5,0.1\n")
+    data = read_ranges(str(path))
+    assert data.device_ids == ("A1", "A2", "A3") and list(data.lines) == [3, 4]
+    assert list(data.range_m) == [5.0, 4.5] and data.std_m[1] == 0.1
