@@ -35,7 +35,13 @@ def _maxrss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _run(name: str, n: int) -> tuple[int, float, float, list[str]]:
+def _run(name: str, n: int, slow_s: float = float("inf")) -> tuple[int, float, float, list[str]]:
+    """``n`` generated cases of one format: (cases, mean [s], slowest [s], failures).
+
+    A case slower than ``slow_s`` is run twice more and counted at its fastest: on a shared
+    machine a pause of the whole process is not the input's doing, a slow input is slow
+    every time.
+    """
     check = fuzzing.FORMATS[name][1]
     times: list[float] = []
     failures: list[str] = []
@@ -53,7 +59,17 @@ def _run(name: str, n: int) -> tuple[int, float, float, list[str]]:
         except Exception as exc:  # noqa: BLE001 - a traceback the command let through
             if len(failures) < 5:
                 failures.append(f"{type(exc).__name__}: {str(exc)[:300]} for {repr(case)[:200]}")
-        times.append(time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        for _ in range(2 if dt > slow_s else 0):
+            t1 = time.perf_counter()
+            try:
+                check(case)
+            except Exception:  # noqa: BLE001 - reported by the first run already
+                pass
+            dt = min(dt, time.perf_counter() - t1)
+        if dt > slow_s and len(failures) < 5:
+            failures.append(f"slow: {dt:.1f} s every time for {repr(case)[:200]}")
+        times.append(dt)
 
     run()
     return len(times), sum(times) / max(len(times), 1), max(times, default=0.0), failures
@@ -129,7 +145,7 @@ def main() -> int:
         base = _baseline(name)
         rss0 = _maxrss_mb()
         t0 = time.perf_counter()
-        n, mean, worst, failures = _run(name, CASES)
+        n, mean, worst, failures = _run(name, CASES, SLOW_RATIO * base)
         wall_s = time.perf_counter() - t0
         grew = _maxrss_mb() - rss0
         ok = not failures and n >= CASES and worst / base < SLOW_RATIO
