@@ -96,7 +96,7 @@ def _run_end_to_end(names: list[str]) -> int:
             n, _, worst, failures = _run(name, E2E_CASES)
             ok = not failures and n >= E2E_CASES
             bad += not ok
-            print(f"{name + ' (cli)':<17}{n:>7}{'':>11}{'':>12}{'':>9}{'':>9}{worst * 1e3:>10.1f}"
+            print(f"{name + ' (cli)':<22}{n:>7}{'':>11}{'':>12}{'':>9}{'':>9}{worst * 1e3:>10.1f}"
                   f"{time.perf_counter() - t0:>8.0f}  {'ok' if ok else 'FAILED'}", flush=True)
             for f in failures:
                 print(f"    {f}")
@@ -139,7 +139,7 @@ def main() -> int:
     names = sorted(fuzzing.FORMATS)
     wanted = [a for a in sys.argv[1:] if a in names]
     bad = 0
-    print(f"{'format':<17}{'cases':>7}{'mean/base':>11}{'worst/base':>12}{'mem +MB':>9}"
+    print(f"{'format':<22}{'cases':>7}{'mean/base':>11}{'worst/base':>12}{'mem +MB':>9}"
           f"{'ms/case':>9}{'worst ms':>10}{'wall s':>8}  result")
     for name in wanted or names:
         base = _baseline(name)
@@ -150,7 +150,7 @@ def main() -> int:
         grew = _maxrss_mb() - rss0
         ok = not failures and n >= CASES and worst / base < SLOW_RATIO
         bad += not ok
-        print(f"{name:<17}{n:>7}{mean / base:>11.2f}{worst / base:>12.1f}{grew:>9.1f}"
+        print(f"{name:<22}{n:>7}{mean / base:>11.2f}{worst / base:>12.1f}{grew:>9.1f}"
               f"{mean * 1e3:>9.2f}{worst * 1e3:>10.1f}{wall_s:>8.0f}  "
               f"{'ok' if ok else 'FAILED'}", flush=True)
         for f in failures:
