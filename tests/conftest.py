@@ -32,7 +32,7 @@ def realdata() -> Path:
 #: gate were merged together; each is a defect to fix, listed here so that none is hidden.
 @pytest.fixture(autouse=True)
 def _qt_objects_die_in_their_test(request):
-    """Widgets a test made are deleted by Qt before the next test starts.
+    """What a Qt test left for the garbage collector is collected before the next test starts.
 
     Left to Python's garbage collector, a pyqtgraph plot can be collected in the middle of a
     later test, and Qt then calls a virtual method of a label whose Python half is already gone
@@ -47,17 +47,11 @@ def _qt_objects_die_in_their_test(request):
     from PySide6.QtWidgets import QApplication
 
     app = QApplication.instance()
-    if not isinstance(app, QApplication):  # none, or a QGuiApplication (a PNG was rendered)
-        return
-    if not (app.topLevelWidgets() or "qtbot" in request.fixturenames):
+    if app is None or "qtbot" not in request.fixturenames:
         return
     import gc
 
-    for w in app.topLevelWidgets():
-        w.close()
-        w.deleteLater()
-    QCoreApplication.sendPostedEvents(None, QEvent.Type.DeferredDelete)
-    app.processEvents()
+    QCoreApplication.sendPostedEvents(None, QEvent.Type.DeferredDelete)  # deleteLater'd ones
     gc.collect()
 
 
