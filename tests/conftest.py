@@ -28,8 +28,6 @@ def realdata() -> Path:
     return p
 
 
-#: Tests that fail on main after the step controllers, the gateway flow and the acceptance
-#: gate were merged together; each is a defect to fix, listed here so that none is hidden.
 @pytest.fixture(autouse=True)
 def _qt_objects_die_in_their_test(request):
     """What a Qt test left for the garbage collector is collected before the next test starts.
@@ -48,6 +46,8 @@ def _qt_objects_die_in_their_test(request):
     gc.collect()  # no forced deletion of Qt objects here: module-scoped wizards live on
 
 
+#: Tests that fail on main after the step controllers, the gateway flow and the acceptance
+#: gate were merged together; each is a defect to fix, listed here so that none is hidden.
 KNOWN_FAILING = {
     "tests/test_site_acceptance.py::test_the_wizard_revisit_names_the_moved_anchor":
         "wizard revisit fails after the merge",
