@@ -86,18 +86,32 @@ def test_export_formats(solved, fmt):
     assert proc.returncode == 0, proc.stderr
     text = dest.read_text()
     anchors = [d for d in sc.ids if d.startswith("A")]
+    result = json.loads(out.read_text())
+    solved_at = {d["id"]: d["position"] for d in result["devices"]}
     if fmt == "csv":
         rows = list(csv.DictReader(text.splitlines()))
-        assert list(rows[0]) == ["id", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z"]
-        assert [r["id"] for r in rows] == anchors
+        assert list(rows[0]) == ["id", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z",
+                                 "sigma_level"]
+        assert [r["id"] for r in rows] == sorted(anchors, key=lambda d: int(d[1:]))
+        assert {r["sigma_level"] for r in rows} == {"1-sigma"}
+        for r in rows:
+            assert [float(r[k]) for k in "xyz"] == pytest.approx(solved_at[r["id"]], abs=1e-4)
     elif fmt == "json":
         doc = json.loads(text)
         assert [d["id"] for d in doc["devices"]] == anchors
     else:
+        # integer anchor numbers 0-255, the labels in FILE_lps_ids.csv beside it, exactly
+        # as the commissioning writes anchors.yaml and anchors_lps_ids.csv
+        labels = {int(r["lps_id"]): r["label"] for r in csv.DictReader(
+            (folder / "anchors_lps_ids.csv").read_text().splitlines())}
+        assert sorted(labels.values()) == sorted(anchors) and set(labels) == set(range(len(anchors)))
         lines = [ln for ln in text.splitlines() if ln and not ln.startswith("#")]
         assert len(lines) == len(anchors)
-        key, rest = lines[0].split(":", 1)
-        assert key == "A1" and rest.strip().startswith("{x: ") and "z: " in rest
+        for ln in lines:
+            key, rest = ln.split(":", 1)
+            xyz = [float(v.split(":")[1]) for v in rest.strip().strip("{}").split(",")]
+            assert xyz == pytest.approx(solved_at[labels[int(key)]], abs=1e-4)
+        assert "anchors_lps_ids.csv" in proc.stdout
 
 
 def test_relative_solve_without_survey(tmp_path):

@@ -204,8 +204,16 @@ def _limit(dof: np.ndarray, k: float) -> np.ndarray:
     return np.where(dof > 0, chi2_dist.ppf(p, np.maximum(dof, 1)), np.inf)
 
 
+def _consistent(f: _Fit, use: np.ndarray, k: float) -> bool:
+    """The kept rows together within the k-sigma probability (chi2 over their coordinates
+    less the rigid motion's six): many rows each just inside their limit are not a fit."""
+    dof = int(f.dof[use].sum()) - 6
+    return dof <= 0 or f.cost <= float(_limit(np.array([dof]), k)[0])
+
+
 def _robust(rel, sv, tol, k) -> _Fit | None:
-    """The fit that leaves out the fewest rows (at most two) with every kept row agreeing."""
+    """The fit that leaves out the fewest rows (at most two) with every kept row agreeing,
+    and the kept rows together too (:func:`_consistent`)."""
     n = len(sv)
     rows = np.arange(n)
     best = None
@@ -217,7 +225,9 @@ def _robust(rel, sv, tol, k) -> _Fit | None:
             if f is None:
                 continue
             bad = f.norm2 > _limit(f.dof, k)
-            key = (int(bad.sum()), f.cost if not bad[use].any() else np.inf, float(
+            # a fit whose kept rows do not agree together leaves at least one more row out
+            count = int(bad.sum()) if _consistent(f, use, k) else max(int(bad.sum()), drop + 1)
+            key = (count, f.cost if not bad[use].any() else np.inf, float(
                 np.minimum(f.norm2, _limit(f.dof, k)).sum()))
             if best is None or key < best[0]:
                 best = (key, f)
@@ -255,7 +265,12 @@ def survey_vs_ranges(ids, xyz_m, std_m, relative_m, relative_sigma_m, *, lines=N
              f"{k:g} sigma (largest offset "
              f"{max((r.distance_m for r in rows), default=_largest(sv, fit)):.3f} m)"]
     if not len(bad):
-        return Acceptance(True, notes=tuple(notes))
+        if _consistent(fit, np.ones(len(sv), dtype=bool), k):
+            return Acceptance(True, notes=tuple(notes))
+        return Acceptance(False, messages=(
+            f"the survey as a whole does not fit the ranges' shape (chi2 {fit.cost:.1f} over "
+            f"{int(fit.dof.sum())} coordinates, every row alone within {k:g} sigma): check "
+            "every row",), notes=tuple(notes))
     messages, cause, swapped, unit = [], "", (), ""
     scale = _scale(rel, sv)
     for u, f in UNITS:
@@ -265,6 +280,13 @@ def survey_vs_ranges(ids, xyz_m, std_m, relative_m, relative_sigma_m, *, lines=N
                             f"survey is in {u}; divide every coordinate by {f:g}")
     if not cause:
         swap = _swap(rel, sv, tol, k)
+        # a swap frees no coordinate; leaving the flagged rows out frees their coordinates:
+        # the swap is named only when it explains the residuals better than that, each
+        # freed coordinate counted as two units of chi2 (Akaike), so that one bad row is
+        # not blamed on two innocent ones
+        kept = float(np.delete(fit.norm2, bad).sum())
+        if swap is not None and not swap[1].cost < kept + 2.0 * float(fit.dof[bad].sum()):
+            swap = None
         if swap is not None:
             (i, j), fixed = swap
             cause, swapped = "swap", (ids[i], ids[j])

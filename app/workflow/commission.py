@@ -219,8 +219,11 @@ class _Run:
         self.report.result, self.report.map = out.result, out.map
         if acc is not None and not acc.ok:
             # a rejected survey is not the site's commissioning: the files say why, the
-            # database keeps nothing of it, and commission() exits 1 naming the rows
+            # database keeps nothing of it, and commission() exits 1 naming the rows. The
+            # verification points are still measured: they show where the survey is wrong.
             step.take(out)
+            if self.opts.verify_path is not None:
+                self.verify(out)
             self._write_rejected(out, renderer, reporter)
             return
         step.task_done(0.0, out)

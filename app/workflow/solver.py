@@ -166,22 +166,24 @@ def natural_key(device_id: str):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", device_id)]
 
 
-def write_anchors_csv(path: Path, result: TopologyResult) -> None:
+def write_anchors_csv(path: Path, result: TopologyResult, *, inputs=()) -> None:
     """``id,x,y,z,sigma_x,sigma_y,sigma_z,sigma_level`` [m] of every anchor, sorted by id;
-    the sigmas are 1-sigma (``sigma_level`` says so on every row)."""
+    the sigmas are 1-sigma (``sigma_level`` says so on every row). ``inputs``: files the
+    output must not be (app.core.outputs)."""
     rows = []
     for k in sorted(_anchor_index(result), key=lambda k: natural_key(result.ids[k])):
         s = np.sqrt(np.clip(np.diag(result.marginals_m2[k]), 0, None))
         rows.append([result.ids[k], *(format_float(v, 4) for v in result.positions_m[k]),
                      *(format_float(v, 4) for v in s), "1-sigma"])
-    write_csv(path, ["id", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z", "sigma_level"], rows)
+    write_csv(path, ["id", "x", "y", "z", "sigma_x", "sigma_y", "sigma_z", "sigma_level"], rows,
+              inputs=inputs)
 
 
-def write_anchors_json(path: Path, result: TopologyResult) -> None:
+def write_anchors_json(path: Path, result: TopologyResult, *, inputs=()) -> None:
     """The result JSON with the anchors only."""
     doc = result_document(result)
     doc["devices"] = [d for d in doc["devices"] if d["role"] == "anchor"]
-    write_json(path, doc)
+    write_json(path, doc, inputs=inputs)
 
 
 def lps_ids(ids) -> dict[str, int]:
@@ -195,25 +197,35 @@ def lps_ids(ids) -> dict[str, int]:
     return {d: k for k, d in enumerate(sorted(ids, key=natural_key))}
 
 
-def write_anchors_lps_yaml(path: Path, result: TopologyResult) -> dict[str, int]:
+def lps_ids_path(path) -> Path:
+    """Where the LPS numbers' labels go beside the YAML: ``anchors.yaml`` ->
+    ``anchors_lps_ids.csv``."""
+    p = Path(path)
+    return p.with_name(p.stem + "_lps_ids.csv")
+
+
+def write_anchors_lps_yaml(path: Path, result: TopologyResult, *, inputs=(),
+                           source: str = "uwbc commission") -> dict[str, int]:
     """The Loco Positioning System mapping ``N: {x: .., y: .., z: ..}`` with integer anchor
-    ids (0-255); returns {label: N} (written alongside by :func:`write_lps_ids_csv`)."""
+    ids (0-255); returns {label: N} (written alongside by :func:`write_lps_ids_csv`).
+    ``source``: the command named in the header comment."""
     frame = "relative frame" if result.relative else "survey frame"
     idx = _anchor_index(result)
     ids = lps_ids([result.ids[k] for k in idx])
-    lines = [f"# anchor positions [m] from uwbc commission ({frame}); anchor number: label",
+    lines = [f"# anchor positions [m] from {source} ({frame}); anchor number: label",
              "# " + ", ".join(f"{n}: {d}" for d, n in sorted(ids.items(), key=lambda t: t[1]))]
     for k in sorted(idx, key=lambda k: ids[result.ids[k]]):
         x, y, z = result.positions_m[k]
         lines.append(f"{ids[result.ids[k]]}: {{x: {x:.4f}, y: {y:.4f}, z: {z:.4f}}}")
-    write_text(path, "\n".join(lines) + "\n", what="LPS YAML output")
+    write_text(path, "\n".join(lines) + "\n", inputs=inputs, what="LPS YAML output")
     return ids
 
 
-def write_lps_ids_csv(path: Path, ids: dict[str, int]) -> None:
+def write_lps_ids_csv(path: Path, ids: dict[str, int], *, inputs=()) -> None:
     """``lps_id,label``: which anchor each LPS number is."""
     write_csv(path, ["lps_id", "label"], [[str(n), d] for d, n in sorted(ids.items(),
-                                                                          key=lambda t: t[1])])
+                                                                          key=lambda t: t[1])],
+              inputs=inputs)
 
 
 def write_heatmap_csv(path: Path, m: Map) -> None:
