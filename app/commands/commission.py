@@ -112,7 +112,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--floor-plan", metavar="PLAN.json",
                    help="floor-plan placement: {\"image\": \"hall.png\", \"points\": [two points "
                    "{\"pixel\": [u, v], \"x\": .., \"y\": ..} or {\"pixel\": [u, v], \"anchor\": "
-                   "\"A1\"}]}; drawn under heatmap.png and in report.pdf")
+                   "\"A1\"}]}; the image a PNG, JPEG or PDF (\"page\": N, \"dpi\": 150: "
+                   "the pixels of that page at that resolution); drawn under heatmap.png and in "
+                   "report.pdf")
     p.add_argument("--technician", metavar="NAME", help="who commissions the site (for report.pdf)")
     p.add_argument("--timeout", type=_positive, default=60.0, metavar="S",
                    help="give up on a pair or a stop after S seconds without enough data (default 60)")
@@ -167,10 +169,10 @@ def run(args: argparse.Namespace) -> int:
 
     _, check, _ = check_inputs(args.simulate, args.survey, args.output, opts)  # bad input first
     if args.floor_plan:
-        from app.core.floorplan import load
+        from app.workflow.floorplans import load_plan
 
         sv = check.survey
-        plan = load(args.floor_plan, {d: p for d, p in zip(sv.ids, sv.xyz_m)})
+        plan = load_plan(args.floor_plan, {d: p for d, p in zip(sv.ids, sv.xyz_m)})
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         store = CalibrationStore(Path(args.db) if args.db else default_db_path())

@@ -16,6 +16,7 @@ from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLab
                                QTableWidget, QTableWidgetItem, QVBoxLayout)
 
 from app.core.flow import MIN_PARTNERS, MIN_TAG_STOPS, PageId, ResultStatus
+from app.errors import UwbcError
 from app.gui.stepdriver import StepRunner
 from app.gui.views import FloorPlanView
 from app.gui.widgets import FlowPage, ProgressRow
@@ -49,8 +50,15 @@ class TopologyPage(FlowPage):
         self.setSubTitle("Carry the tag to a stop, leave it there while the anchors range to it, "
                          "then go on to the next. Spread the stops over the whole area.")
         row = QHBoxLayout()
+        left = QVBoxLayout()
         self.plan = FloorPlanView("Discovered topology (relative frame, before alignment)")
-        row.addWidget(self.plan, 3)
+        left.addWidget(self.plan, 1)
+        self.plan_note = QLabel("")
+        self.plan_note.setWordWrap(True)
+        self.plan_note.setObjectName("note")
+        left.addWidget(self.plan_note)
+        row.addLayout(left, 3)
+        self._plan_key: tuple | None = None
         side = QVBoxLayout()
         self.table = QTableWidget(0, 3)
         self.table.setHorizontalHeaderLabels(("tag stop", "anchors", "ranges"))
@@ -100,6 +108,8 @@ class TopologyPage(FlowPage):
         ctx.solver.finished.connect(self._solved)
         ctx.solver.failed.connect(self._solve_failed)
         ctx.solver.progressed.connect(self._solve_progress)
+        ctx.result_changed.connect(lambda _surveyed: self.show_floor_plan())
+        self.show_floor_plan()
 
     @property
     def n_stops(self) -> int:
@@ -112,6 +122,48 @@ class TopologyPage(FlowPage):
     @property
     def clocks_done(self) -> bool:
         return self.step.clocks_done
+
+    def show_floor_plan(self) -> None:
+        """The floor plan under the relative topology once the survey has aligned the anchors:
+        placed through the anchors' aligned and relative positions (the alignment's inverse);
+        the note under the view says why it is not shown yet."""
+        from app.core.floorplan import in_frame, rigid_xy
+
+        ctx = self.ctx
+        plan, aligned, rel = ctx.floor_plan, ctx.aligned, ctx.topology
+        key = (id(plan), id(aligned), id(rel))
+        if key == self._plan_key:
+            return
+        self._plan_key = key
+        shown, note = None, ""
+        if plan is None:
+            note = ("Floor plan: none loaded. Load one on the uncertainty page; it is shown "
+                    "here too once the survey has aligned the anchors.")
+        elif aligned is None or rel is None or not aligned.result.success:
+            note = ("Floor plan: cannot be shown here yet. This view is in the ranges' own "
+                    "frame; the plan is placed here once the survey has aligned the anchors.")
+        else:
+            a, r = aligned.result, rel.result
+            ids = [d for d, role in zip(a.ids, a.roles) if role == "anchor" and d in r.ids]
+            world = np.array([a.position(d)[:2] for d in ids]).reshape(-1, 2)
+            here = np.array([r.position(d)[:2] for d in ids]).reshape(-1, 2)
+            try:
+                m = rigid_xy(world, here)
+                shown = in_frame(plan, world, here)
+                self.plan.set_floor_plan(shown)
+            except (ValueError, UwbcError) as exc:
+                shown, note = None, f"Floor plan: cannot be shown here ({exc})."
+            else:
+                rms = float(np.sqrt(np.mean(np.sum((world @ m[:, :2].T + m[:, 2] - here) ** 2, 1))))
+                note = (f"Floor plan placed in this frame through the alignment with the survey "
+                        f"({len(ids)} anchors, {rms:.3f} m rms).")
+        if shown is None:
+            self.plan.set_floor_plan(None)
+        self.plan_note.setText(note)
+
+    def showEvent(self, event) -> None:  # noqa: N802 - Qt's name
+        super().showEvent(event)
+        self.show_floor_plan()  # a plan loaded on a later page, then Back
 
     def initializePage(self) -> None:
         if not self.step.started:  # once: the devices are mounted; a new phase of data
@@ -174,6 +226,7 @@ class TopologyPage(FlowPage):
                                       >= MIN_TAG_STOPS and not step.done)
         self.auto_button.setEnabled(bool(step.todo) and not self.runner.auto)
         self._fill(self.ctx.session.stops)
+        self.show_floor_plan()
 
     def _solve(self) -> None:
         self.solve_run = self.ctx.solve(surveyed=False)

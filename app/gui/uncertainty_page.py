@@ -92,7 +92,7 @@ class UncertaintyPage(FlowPage):
 
     def load_floor_plan(self, path) -> None:
         """Place the floor plan of a placement file under the map (and in the report)."""
-        from app.core.floorplan import load
+        from app.workflow.floorplans import load_plan as load
         from app.errors import UwbcError
 
         sv = self.ctx.survey_check.survey if self.ctx.survey_check is not None else None

@@ -183,6 +183,20 @@ class FloorPlanView(_View):
         self.edges: list[tuple[np.ndarray, np.ndarray, float]] = []
         self.ell: tuple = ()
         self.ellipse_scale = 1.0
+        #: The floor plan's ImageItem when one is shown (set_floor_plan).
+        self.floor_plan = None
+
+    def set_floor_plan(self, plan) -> None:
+        """A placed floor plan (app.core.floorplan, in this view's frame) under the graph, or
+        None to take it away."""
+        from app.gui.floorplan_view import plan_item
+
+        if self.floor_plan is not None:
+            self.removeItem(self.floor_plan)
+            self.floor_plan = None
+        if plan is not None:
+            self.floor_plan = plan_item(plan)
+            self.addItem(self.floor_plan)
 
     def set_positions(self, anchor_ids, anchors_m, stops_m, stop_ids=None) -> None:
         """Anchors (ids, (k, 3) [m]) and tag stops ((n, 3) [m], their ids if known)."""
