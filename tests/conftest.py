@@ -64,10 +64,6 @@ KNOWN_FAILING = {
                                         "(the gateway steps still run on app/workflow/procedural.py)",
     "tests/test_commission.py::test_known_devices_skip_calibration_and_the_quality_check_fails_after_writing":
         "second commissioning with known devices fails after the merge",
-    "tests/test_site_acceptance.py::test_the_wizard_revisit_names_the_moved_anchor":
-        "wizard revisit fails after the merge",
-    "tests/test_site_acceptance.py::test_a_survey_off_by_30_cm_fails_and_so_do_the_points_near_that_anchor":
-        "verification with a survey off by 0.3 m fails after the merge",
 }
 
 

@@ -59,27 +59,26 @@ def test_two_swapped_rows_are_named(seed):
     assert any(f"rows {i + 1} ({sv.ids[i]}) and {j + 1} ({sv.ids[j]})" in m for m in v.messages)
 
 
-#: A known defect: with a 1 m height typo in a corner of hall seed 3, the robust rigid fit of
-#: the ranges' shape onto the survey leaves out the wrong rows and blames A6 and A8 (a swap)
-#: instead of A4. The survey is still rejected; the row named is wrong.
-_WRONG_ROW = pytest.mark.xfail(strict=True, reason="height typo in a corner: wrong rows named")
+#: Seeds of the one-cell typo cases: more than the others, since the rigid fit and the swap
+#: test compete there (a height typo in a corner was once blamed on two swapped rows).
+TYPO_SEEDS = range(6)
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("axis", [0, 1, 2])
-def test_a_one_cell_typo_names_the_row_and_the_column(seed, axis, request):
-    known_defect = (seed, axis) == (3, 2)
+@pytest.mark.parametrize("seed", TYPO_SEEDS)
+@pytest.mark.parametrize("axis, row", [(0, "corner"), (1, "corner"), (2, "corner"),
+                                       (2, "height only")])
+def test_a_one_cell_typo_names_the_row_and_the_column(seed, axis, row):
     sc = scenarios.hall(seed, survey="corners+heights", repeats=REPEATS)
-    row = seed % 4
+    # the first four rows are the fully surveyed corners, the others heights only
+    row = seed % 4 + (4 if row == "height only" else 0)
     xyz = sc.survey.xyz_m.copy()
+    assert np.isfinite(xyz[row, axis])
     xyz[row, axis] += 1.0 if axis == 2 else 3.0
     _, sv, rel, al = _solves(seed, xyz)
     v = assess(sv, rel, al)
-    assert not v.ok  # rejected: this holds in every case, the known defect's too
-    if known_defect:
-        request.applymarker(_WRONG_ROW)
+    assert not v.ok
     assert [r.id for r in v.rows] == [sv.ids[row]], v.messages
-    assert v.cause == "typo"
+    assert v.cause == "typo" and not v.swapped
     expected = sc.position(sv.ids[row])[axis]
     assert v.rows[0].expected_m[axis] == pytest.approx(expected, abs=0.1)
     assert any(f"column '{'xyz'[axis]}'" in m for m in v.messages)
