@@ -29,6 +29,9 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2 as chi2_dist
 from scipy.stats import norm
 
+from app.core.survey_units import (HEIGHT_RANGE_M, MAX_SPAN_M, UNITS, UnitFinding,  # noqa: F401
+                                   survey_units)
+
 #: A row contradicts the ranges beyond this many sigma (two-sided, per degree of freedom).
 K_SIGMA = 4.0
 #: Smallest position tolerance of one surveyed row [m] (unmodelled errors: antenna phase
@@ -36,11 +39,6 @@ K_SIGMA = 4.0
 FLOOR_M = 0.02
 #: chi2/dof of the aligned solve above this: the ranges and the survey do not fit together.
 MAX_CHI2_DOF = 4.0
-#: Unit factors recognised (surveys typed in centimetres or millimetres).
-UNITS = (("cm", 100.0), ("mm", 1000.0))
-#: Plausible mounting heights [m] and the largest span of one UWB network [m].
-HEIGHT_RANGE_M = (-5.0, 40.0)
-MAX_SPAN_M = 400.0
 
 
 @dataclass(frozen=True)
@@ -93,63 +91,6 @@ class Acceptance:
                 "rows": [{"id": r.id, "row": r.index + 1, "line": r.line,
                           "offset_m": [None if not math.isfinite(v) else v for v in r.offset_m],
                           "distance_m": r.distance_m, "sigmas": r.sigmas} for r in self.rows]}
-
-
-# --- the numbers alone ----------------------------------------------------------------------
-@dataclass(frozen=True)
-class UnitFinding:
-    """A survey whose numbers are in another unit: unit, factor, why, converted rows."""
-
-    unit: str
-    factor: float
-    reason: str
-    converted_m: np.ndarray
-
-    def message(self, ids) -> str:
-        rows = []
-        for d, p in zip(ids, self.converted_m):
-            rows.append(f"{d} " + ",".join("" if not np.isfinite(v) else f"{v:.3f}" for v in p))
-        return (f"the survey looks typed in {self.unit} ({self.reason}); give metres: "
-                + "; ".join(rows))
-
-
-def survey_units(xyz_m) -> UnitFinding | None:
-    """Centimetres or millimetres recognised from the magnitudes alone, else None.
-
-    ``xyz_m`` (k, 3), NaN where not surveyed. In metres a survey has mounting heights
-    within HEIGHT_RANGE_M and spans at most MAX_SPAN_M; a unit is named only when the
-    metre reading is implausible and the converted one plausible.
-    """
-    xyz = np.asarray(xyz_m, dtype=float).reshape(-1, 3)
-    z = xyz[:, 2][np.isfinite(xyz[:, 2])]
-    full = xyz[np.all(np.isfinite(xyz), axis=1)]
-    span = _span(full)
-
-    def plausible(f: float) -> bool:
-        """The bulk of the heights a mounting height and the span one network's."""
-        heights = z.size == 0 or 0.5 <= float(np.median(np.abs(z))) / f <= HEIGHT_RANGE_M[1]
-        return heights and span / f <= MAX_SPAN_M
-
-    if plausible(1.0):
-        return None
-    fits = [(u, f) for u, f in UNITS if plausible(f)]
-    if not fits:
-        return None
-    # the unit that makes heights most like a ceiling (about 3 m), else spans like a hall
-    if z.size:
-        u, f = min(fits, key=lambda uf: abs(math.log(max(np.median(np.abs(z)) / uf[1], 1e-6) / 3.0)))
-        why = f"heights of {np.median(z):g} are {np.median(z) / f:.2f} m in {u}"
-    else:
-        u, f = min(fits, key=lambda uf: abs(math.log(max(span / uf[1], 1e-6) / 30.0)))
-        why = f"anchors {span:g} apart are {span / f:.1f} m in {u}"
-    return UnitFinding(u, f, why, xyz / f)
-
-
-def _span(p: np.ndarray) -> float:
-    if len(p) < 2:
-        return 0.0
-    d = p[:, None, :] - p[None, :, :]
-    return float(np.sqrt((d ** 2).sum(-1)).max())
 
 
 # --- survey against the ranges ---------------------------------------------------------------

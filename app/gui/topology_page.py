@@ -142,6 +142,9 @@ class TopologyPage(FlowPage):
         elif aligned is None or rel is None or not aligned.result.success:
             note = ("Floor plan: cannot be shown here yet. This view is in the ranges' own "
                     "frame; the plan is placed here once the survey has aligned the anchors.")
+        elif aligned.acceptance is not None and not aligned.acceptance.ok:
+            note = ("Floor plan: not shown here. The survey contradicts the ranges (uncertainty "
+                    "page), so the alignment that would place it is not trusted.")
         else:
             a, r = aligned.result, rel.result
             ids = [d for d, role in zip(a.ids, a.roles) if role == "anchor" and d in r.ids]

@@ -188,3 +188,18 @@ def test_a_pdf_plan_that_cannot_be_rendered_is_one_line_naming_the_file(tmp_path
     assert "\n" not in str(e.value) and "bad.pdf" in str(e.value) and "poppler-utils" in str(e.value)
     with pytest.raises(InputError, match="page"):
         floorplan.load(placement("bad.pdf", page=0))
+
+
+def test_a_survey_that_contradicts_the_ranges_places_no_plan_under_the_topology(wizard, tmp_path):
+    from dataclasses import replace
+
+    from app.core.acceptance import Acceptance
+    from app.core.flow import PageId
+
+    plan = _placement(tmp_path)
+    _, rel, al = _outcomes()
+    page = wizard.page_of(PageId.TOPOLOGY)
+    wizard.ctx.floor_plan = plan
+    wizard.ctx.take_outcome(rel)
+    wizard.ctx.take_outcome(replace(al, acceptance=Acceptance(False, messages=("rows swapped",))))
+    assert page.plan.floor_plan is None and "contradicts the ranges" in page.plan_note.text()
