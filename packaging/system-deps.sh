@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Debian packages the tool needs: Qt's runtime libraries (even offscreen), fonts so text does
-# not render as boxes, and python3-venv for the virtual environment.
+# not render as boxes, poppler-utils (pdftoppm: PDF floor plans, the report's page check) and
+# python3-venv for the virtual environment.
 # Usage: system-deps.sh            install what is missing (as root), else print the command
 set -u
 PKGS="libgl1 libegl1 libxkbcommon0 libfontconfig1 libdbus-1-3 libglib2.0-0 fonts-dejavu-core \
