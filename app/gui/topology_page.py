@@ -108,7 +108,7 @@ class TopologyPage(FlowPage):
         ctx.solver.finished.connect(self._solved)
         ctx.solver.failed.connect(self._solve_failed)
         ctx.solver.progressed.connect(self._solve_progress)
-        ctx.result_changed.connect(lambda _surveyed: self.show_floor_plan())
+        ctx.result_changed.connect(self._result_changed)
         self.show_floor_plan()
 
     @property
@@ -163,6 +163,9 @@ class TopologyPage(FlowPage):
         if shown is None:
             self.plan.set_floor_plan(None)
         self.plan_note.setText(note)
+
+    def _result_changed(self, _surveyed: bool) -> None:
+        self.show_floor_plan()
 
     def showEvent(self, event) -> None:  # noqa: N802 - Qt's name
         super().showEvent(event)
