@@ -29,6 +29,9 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2 as chi2_dist
 from scipy.stats import norm
 
+from app.core.survey_units import (HEIGHT_RANGE_M, MAX_SPAN_M, UNITS, UnitFinding,  # noqa: F401
+                                   survey_units)
+
 #: A row contradicts the ranges beyond this many sigma (two-sided, per degree of freedom).
 K_SIGMA = 4.0
 #: Smallest position tolerance of one surveyed row [m] (unmodelled errors: antenna phase
@@ -36,11 +39,6 @@ K_SIGMA = 4.0
 FLOOR_M = 0.02
 #: chi2/dof of the aligned solve above this: the ranges and the survey do not fit together.
 MAX_CHI2_DOF = 4.0
-#: Unit factors recognised (surveys typed in centimetres or millimetres).
-UNITS = (("cm", 100.0), ("mm", 1000.0))
-#: Plausible mounting heights [m] and the largest span of one UWB network [m].
-HEIGHT_RANGE_M = (-5.0, 40.0)
-MAX_SPAN_M = 400.0
 
 
 @dataclass(frozen=True)
@@ -95,63 +93,6 @@ class Acceptance:
                           "distance_m": r.distance_m, "sigmas": r.sigmas} for r in self.rows]}
 
 
-# --- the numbers alone ----------------------------------------------------------------------
-@dataclass(frozen=True)
-class UnitFinding:
-    """A survey whose numbers are in another unit: unit, factor, why, converted rows."""
-
-    unit: str
-    factor: float
-    reason: str
-    converted_m: np.ndarray
-
-    def message(self, ids) -> str:
-        rows = []
-        for d, p in zip(ids, self.converted_m):
-            rows.append(f"{d} " + ",".join("" if not np.isfinite(v) else f"{v:.3f}" for v in p))
-        return (f"the survey looks typed in {self.unit} ({self.reason}); give metres: "
-                + "; ".join(rows))
-
-
-def survey_units(xyz_m) -> UnitFinding | None:
-    """Centimetres or millimetres recognised from the magnitudes alone, else None.
-
-    ``xyz_m`` (k, 3), NaN where not surveyed. In metres a survey has mounting heights
-    within HEIGHT_RANGE_M and spans at most MAX_SPAN_M; a unit is named only when the
-    metre reading is implausible and the converted one plausible.
-    """
-    xyz = np.asarray(xyz_m, dtype=float).reshape(-1, 3)
-    z = xyz[:, 2][np.isfinite(xyz[:, 2])]
-    full = xyz[np.all(np.isfinite(xyz), axis=1)]
-    span = _span(full)
-
-    def plausible(f: float) -> bool:
-        """The bulk of the heights a mounting height and the span one network's."""
-        heights = z.size == 0 or 0.5 <= float(np.median(np.abs(z))) / f <= HEIGHT_RANGE_M[1]
-        return heights and span / f <= MAX_SPAN_M
-
-    if plausible(1.0):
-        return None
-    fits = [(u, f) for u, f in UNITS if plausible(f)]
-    if not fits:
-        return None
-    # the unit that makes heights most like a ceiling (about 3 m), else spans like a hall
-    if z.size:
-        u, f = min(fits, key=lambda uf: abs(math.log(max(np.median(np.abs(z)) / uf[1], 1e-6) / 3.0)))
-        why = f"heights of {np.median(z):g} are {np.median(z) / f:.2f} m in {u}"
-    else:
-        u, f = min(fits, key=lambda uf: abs(math.log(max(span / uf[1], 1e-6) / 30.0)))
-        why = f"anchors {span:g} apart are {span / f:.1f} m in {u}"
-    return UnitFinding(u, f, why, xyz / f)
-
-
-def _span(p: np.ndarray) -> float:
-    if len(p) < 2:
-        return 0.0
-    d = p[:, None, :] - p[None, :, :]
-    return float(np.sqrt((d ** 2).sum(-1)).max())
-
-
 # --- survey against the ranges ---------------------------------------------------------------
 def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation R, translation t with dst ~ R src + t (proper rotation)."""
@@ -204,8 +145,16 @@ def _limit(dof: np.ndarray, k: float) -> np.ndarray:
     return np.where(dof > 0, chi2_dist.ppf(p, np.maximum(dof, 1)), np.inf)
 
 
+def _consistent(f: _Fit, use: np.ndarray, k: float) -> bool:
+    """The kept rows together within the k-sigma probability (chi2 over their coordinates
+    less the rigid motion's six): many rows each just inside their limit are not a fit."""
+    dof = int(f.dof[use].sum()) - 6
+    return dof <= 0 or f.cost <= float(_limit(np.array([dof]), k)[0])
+
+
 def _robust(rel, sv, tol, k) -> _Fit | None:
-    """The fit that leaves out the fewest rows (at most two) with every kept row agreeing."""
+    """The fit that leaves out the fewest rows (at most two) with every kept row agreeing,
+    and the kept rows together too (:func:`_consistent`)."""
     n = len(sv)
     rows = np.arange(n)
     best = None
@@ -217,7 +166,9 @@ def _robust(rel, sv, tol, k) -> _Fit | None:
             if f is None:
                 continue
             bad = f.norm2 > _limit(f.dof, k)
-            key = (int(bad.sum()), f.cost if not bad[use].any() else np.inf, float(
+            # a fit whose kept rows do not agree together leaves at least one more row out
+            count = int(bad.sum()) if _consistent(f, use, k) else max(int(bad.sum()), drop + 1)
+            key = (count, f.cost if not bad[use].any() else np.inf, float(
                 np.minimum(f.norm2, _limit(f.dof, k)).sum()))
             if best is None or key < best[0]:
                 best = (key, f)
@@ -255,7 +206,12 @@ def survey_vs_ranges(ids, xyz_m, std_m, relative_m, relative_sigma_m, *, lines=N
              f"{k:g} sigma (largest offset "
              f"{max((r.distance_m for r in rows), default=_largest(sv, fit)):.3f} m)"]
     if not len(bad):
-        return Acceptance(True, notes=tuple(notes))
+        if _consistent(fit, np.ones(len(sv), dtype=bool), k):
+            return Acceptance(True, notes=tuple(notes))
+        return Acceptance(False, messages=(
+            f"the survey as a whole does not fit the ranges' shape (chi2 {fit.cost:.1f} over "
+            f"{int(fit.dof.sum())} coordinates, every row alone within {k:g} sigma): check "
+            "every row",), notes=tuple(notes))
     messages, cause, swapped, unit = [], "", (), ""
     scale = _scale(rel, sv)
     for u, f in UNITS:
@@ -265,6 +221,13 @@ def survey_vs_ranges(ids, xyz_m, std_m, relative_m, relative_sigma_m, *, lines=N
                             f"survey is in {u}; divide every coordinate by {f:g}")
     if not cause:
         swap = _swap(rel, sv, tol, k)
+        # a swap frees no coordinate; leaving the flagged rows out frees their coordinates:
+        # the swap is named only when it explains the residuals better than that, each
+        # freed coordinate counted as two units of chi2 (Akaike), so that one bad row is
+        # not blamed on two innocent ones
+        kept = float(np.delete(fit.norm2, bad).sum())
+        if swap is not None and not swap[1].cost < kept + 2.0 * float(fit.dof[bad].sum()):
+            swap = None
         if swap is not None:
             (i, j), fixed = swap
             cause, swapped = "swap", (ids[i], ids[j])
