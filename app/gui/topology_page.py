@@ -160,7 +160,7 @@ class TopologyPage(FlowPage):
             self.progress.idle(f"{step.recorded[-1]} recorded" if step.recorded else "")
         if step.solve_wanted > self.solved_stops and not self.ctx.solver.busy:
             self.solved_stops = step.solve_wanted
-            self._solve()
+            self.solve()
         if self.runner.auto and not step.todo:
             self.runner.auto = False
         text = step.instruction()
@@ -175,7 +175,8 @@ class TopologyPage(FlowPage):
         self.auto_button.setEnabled(bool(step.todo) and not self.runner.auto)
         self._fill(self.ctx.session.stops)
 
-    def _solve(self) -> None:
+    def solve(self) -> None:
+        """Solve the topology from what was recorded, in the background (drawn when done)."""
         self.solve_run = self.ctx.solve(surveyed=False)
         self.solve_label.setText("solving the topology in the background ...")
 

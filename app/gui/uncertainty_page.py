@@ -67,7 +67,9 @@ class UncertaintyPage(FlowPage):
                                     "coordinates or surveyed anchors (docs/commissioning.md)")
         self.plan_button.clicked.connect(self._browse_plan)
         buttons.addWidget(self.plan_button)
-        self.more_button = QPushButton("Revisit the tag stops (simulated technician)")
+        self.more_button = QPushButton("Revisit the tag stops (simulated)")
+        self.more_button.setToolTip("the simulated technician carries the tag through every "
+                                    "stop once more")
         self.more_button.clicked.connect(self.revisit)
         self.more_button.setVisible(ctx.simulated)
         buttons.addWidget(self.more_button)

@@ -51,7 +51,11 @@ class VerifyPage(FlowPage):
         self.table = QTableWidget(0, len(HEADER))
         self.table.setHorizontalHeaderLabels(HEADER)
         self.table.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
-        self.table.horizontalHeader().setSectionResizeMode(QHeaderView.ResizeMode.Stretch)
+        # each column as wide as its header and its cells (nine of them do not fit in equal
+        # shares of a 1000 px window); the verdict takes what is left
+        header = self.table.horizontalHeader()
+        header.setSectionResizeMode(QHeaderView.ResizeMode.ResizeToContents)
+        header.setStretchLastSection(True)
         self.body.addWidget(self.table, 1)
         row = QHBoxLayout()
         load = QPushButton("Load points CSV ...")

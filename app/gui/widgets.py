@@ -106,9 +106,11 @@ class ProgressRow(QWidget):
             self.elapsed.setText(f"{time.monotonic() - self._t0:5.1f} s")
 
     def idle(self, text: str = "") -> None:
+        """Nothing running: ``text`` says how the last run ended (the clock stops showing)."""
         self._t0 = None
         self.cancel.setEnabled(False)
         self.text.setText(text)
+        self.elapsed.setText("")
 
     @property
     def running(self) -> bool:

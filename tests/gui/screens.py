@@ -35,20 +35,26 @@ PORTS = "/tmp/uwbc-site-bwkx8zkt/ports"
 
 
 def hall_outcomes(seed: int = 4):
-    """(relative, aligned) SolveOutcome of the synthetic hall, the stops named T1@1..T1@10."""
+    """(scenario, relative, aligned) SolveOutcome of the synthetic hall, the stops named
+    T1@1..T1@10; the aligned one with the survey judged against the ranges, as the solve
+    task hands it over."""
+    from app.workflow import accept
+
     sc = scenarios.hall(seed, nlos_fraction=0.06, sigma_m=0.05, n_tags=10, repeats=3,
                         survey="corners+heights")
     names = tuple(f"{TAG}@{k[1:]}" if k.startswith("T") else k for k in sc.ids)
     data = replace(sc.ranges, device_ids=tuple(names[sc.ids.index(d)] for d in sc.ranges.device_ids),
                    std_m=np.full(sc.ranges.range_m.size, sc.sigma_uwb_m))
-    out = []
-    for survey in (None, sc.survey):
-        t0 = time.monotonic()
-        res = solver.solve(data, survey, sigma_uwb_m=sc.sigma_uwb_m)
-        m = solver.heatmap(res) if survey is not None else None
-        out.append(SolveOutcome(survey is not None, data, res, m, solver.residuals(res, data),
-                                sc.sigma_uwb_m, int(data.range_m.size), 0, time.monotonic() - t0))
-    return sc, out[0], out[1]
+    t0 = time.monotonic()
+    rel = solver.solve(data, None, sigma_uwb_m=sc.sigma_uwb_m)
+    relative = SolveOutcome(False, data, rel, None, solver.residuals(rel, data), sc.sigma_uwb_m,
+                            int(data.range_m.size), 0, time.monotonic() - t0)
+    t0 = time.monotonic()
+    ali = solver.solve(data, sc.survey, sigma_uwb_m=sc.sigma_uwb_m)
+    aligned = SolveOutcome(True, data, ali, solver.heatmap(ali), solver.residuals(ali, data),
+                           sc.sigma_uwb_m, int(data.range_m.size), 0, time.monotonic() - t0,
+                           accept.assess(sc.survey, rel, ali))
+    return sc, relative, aligned
 
 
 def _devices(sc):
@@ -71,6 +77,16 @@ def _survey_rows(sc) -> list[list[str]]:
     return rows
 
 
+def _points(sc):
+    """Verification points between the hall's tag stops, as a technician would tape them."""
+    from app.workflow import verify
+
+    stops = sc.truth_m[sc.is_tag]
+    pts = stops + np.array([0.8, 0.6, 0.0])
+    return verify.Points(tuple(f"P{k + 1}" for k in range(len(pts))), pts,
+                         np.full(len(pts), verify.TAPE_STD_M), "points.csv")
+
+
 def build(site_path: str, db_path: str):
     """A simulated-mode wizard whose simulator is never started."""
     from app.gui.app import make_app
@@ -82,12 +98,35 @@ def build(site_path: str, db_path: str):
     store = CalibrationStore(Path(db_path))
     ctx = Commissioning(site_path, store)
     ctx.start_simulator = lambda: None
-    return CommissioningWizard(ctx)
+    wizard = CommissioningWizard(ctx)
+    wizard.ask_before_closing = False  # closed by the tests with unsaved work
+    return wizard
+
+
+def hand_over(ctx, outcomes) -> None:
+    """The wizard's solves hand over the hall's results (of :func:`hall_outcomes`) instead of
+    solving what was collected: the pages start them and receive them from the background
+    runner as always."""
+    _, rel, ali = outcomes
+    ctx.solve = lambda surveyed: ctx.solver.start(_handed_over, ali if surveyed else rel)
+
+
+def _handed_over(outcome):
+    return outcome
 
 
 def _settle(app, ms: int = 350) -> None:
     end = time.monotonic() + ms / 1000
     while time.monotonic() < end:
+        app.processEvents()
+        time.sleep(0.01)
+
+
+def _wait(app, done, what: str, timeout_s: float = 20.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not done():
+        if time.monotonic() > end:
+            raise TimeoutError(f"screens: {what} not within {timeout_s:g} s")
         app.processEvents()
         time.sleep(0.01)
 
@@ -108,11 +147,13 @@ def render(wizard, outcomes, size: tuple[int, int], out_dir: Path, tag: str) -> 
     app = QApplication.instance()
     sc, rel, ali = outcomes
     ctx = wizard.ctx
+    hand_over(ctx, outcomes)
     wizard.resize(*size)
     wizard.show()
     problems: dict[str, list[str]] = {}
     for pid in PageId:
         ctx.session.devices = _devices(sc)
+        solves = getattr(wizard.page_of(pid), "solves", 0)
         wizard.setStartId(int(pid))
         wizard.restart()
         page = wizard.currentPage()
@@ -121,14 +162,15 @@ def render(wizard, outcomes, size: tuple[int, int], out_dir: Path, tag: str) -> 
                                                         "database" if k < 2 else "measured")
                                         for k, d in enumerate(ctx.session.devices[:5])}
         elif pid == PageId.TOPOLOGY:
-            page.solve_run = -1  # as if the background solver had handed this over
-            page._solved(-1, rel)
+            page.solve()  # as after a stop: solved in the background, drawn when it is back
+            _wait(app, lambda: page.solves > solves, "the topology solve")
         elif pid == PageId.SURVEY:
             page.fill(_survey_rows(sc))
         elif pid == PageId.UNCERTAINTY:
-            page.solve_run = -1
-            page._solved(-1, ali)
-            page.progress.idle("solve 1: done")
+            # entering the page started a solve with the survey typed on the survey page
+            _wait(app, lambda: page.solves > solves and not page.progress.running, "the aligned solve")
+        elif pid == PageId.VERIFY:
+            page.set_points(_points(sc))
         page.tick()
         _settle(app)
         page.tick()

@@ -17,12 +17,6 @@ import pyqtgraph as pg
 import pytest
 from PySide6.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QWidget
 
-#: Known: after the step-controller pages and the verification page were merged, drawing the
-#: pages with a solved synthetic hall raises in pyqtgraph's LabelItem.sizeHint during the
-#: page set-up and then hangs (tests/gui/screens.py reaches into the pages' internals, which
-#: changed). Skipped, not an expected failure, so that the hang does not cost the run minutes.
-pytestmark = pytest.mark.skip(reason="known: page internals changed under the screen helper; it hangs")
-
 from app.core.flow import PageId
 from tests.gui import screens
 from tests.gui.readability import (plot_problems, sibling_problems, text_item_problems,
