@@ -1,7 +1,8 @@
 """Step 6: the anchor coordinates, the map and the result, into files and the database.
 
-The procedure is :class:`app.workflow.steps.ExportStep`; the nine files, the PNG and the
-database records are written in the background runner, so the window never freezes.
+The procedure is :class:`app.workflow.steps.ExportStep`; the nine files, the PNG, the
+database records, verification.csv and report.pdf are written in the background runner, so
+the window never freezes.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from PySide6.QtWidgets import (QCheckBox, QFileDialog, QGridLayout, QHBoxLayout,
                                QLineEdit, QPushButton)
 
 from app.core.flow import PageId
-from app.errors import UwbcError
 from app.gui.heatmap_image import render_png
 from app.gui.report import export_extras
 from app.gui.stepdriver import StepRunner
@@ -65,6 +65,10 @@ class ExportPage(FlowPage):
         self.step = ExportStep(ctx.steps, site=ctx.site, renderer=render_png)
         self.runner = StepRunner(ctx, self.step, ctx.fitter, self)
         self.runner.changed.connect(self._exported)
+        #: The background run writing verification.csv and report.pdf (0: none).
+        self.extras_run = 0
+        ctx.fitter.finished.connect(self._extras_written)
+        ctx.fitter.failed.connect(self._extras_failed)
         self.folder_path = Path(self.folder.text())
         self.export_button = QPushButton("Export")
         self.export_button.clicked.connect(self.export)
@@ -86,7 +90,7 @@ class ExportPage(FlowPage):
         if out is None or out.map is None:
             self.report.setText("<span style='color:#b71c1c'>No aligned result to export yet.</span>")
             return
-        if self.runner.pending:
+        if self.runner.pending or self.extras_run:
             return
         ctx.steps.solve = out
         self.folder_path = Path(self.folder.text()).expanduser()
@@ -107,15 +111,29 @@ class ExportPage(FlowPage):
                                 f"{html.escape(step.failed)}</span>")
             step.failed = ""
             return
-        if not step.done:
+        if not step.done or self.extras_run:
             return
-        files = dict(step.files)
-        try:  # verification.csv and report.pdf (the report is drawn with Qt, here)
-            files.update(export_extras(ctx, self.folder_path, files))
-        except (UwbcError, OSError) as exc:
-            self.report.setText("<span style='color:#b71c1c'>Export failed: "
-                                f"{html.escape(str(exc))}</span>")
+        # verification.csv and report.pdf (the report is drawn with Qt's PDF writer) are
+        # written in the background too; :meth:`_extras_written` finishes the export
+        self.export_button.setEnabled(False)
+        self.extras_run = ctx.fitter.start(export_extras, ctx, self.folder_path, dict(step.files))
+
+    def _extras_failed(self, run_id: int, message: str) -> None:
+        if run_id != self.extras_run or run_id == 0:
             return
+        self.extras_run = 0
+        self.export_button.setEnabled(True)
+        self.report.setText(f"<span style='color:#b71c1c'>Export failed: {html.escape(message)}"
+                            "</span>")
+
+    def _extras_written(self, run_id: int, extra) -> None:
+        if run_id != self.extras_run or run_id == 0:
+            return
+        self.extras_run = 0
+        ctx = self.ctx
+        self.export_button.setEnabled(True)
+        files = dict(self.step.files)
+        files.update(extra)
         ctx.session.exported = tuple(str(p) for p in files.values())
         written = self._write_devices() if self.to_devices.isChecked() else []
         items = "".join(f"<li>{html.escape(Path(p).name)}</li>" for p in files.values())
@@ -130,7 +148,7 @@ class ExportPage(FlowPage):
 
     def refresh(self) -> None:
         self.runner.pump()
-        self.busy = self.runner.pending
+        self.busy = self.runner.pending or bool(self.extras_run)
 
     def _write_devices(self) -> list[str]:
         """Send every measured device its calibration record (queued to its link worker)."""
@@ -145,5 +163,5 @@ class ExportPage(FlowPage):
         return sent
 
     def autopilot(self) -> None:
-        if not self.ctx.session.exported and not self.runner.pending:
+        if not self.ctx.session.exported and not self.runner.pending and not self.extras_run:
             self.export()

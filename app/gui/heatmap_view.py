@@ -157,6 +157,7 @@ class HeatmapView(QWidget):
             self.redraws += 1
             self._redraw()
             self._relabel = True
+            return  # the labels on the next tick: one event-loop pass does not do both
         if self._relabel and self.map is not None:
             self._relabel = False
             fit_legend(self.legend, self.plot.getViewBox().width())

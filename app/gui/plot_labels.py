@@ -84,6 +84,27 @@ class Labels:
             self.plot.removeItem(t)
         self.items = []
 
+    def item(self, k: int, text: str) -> pg.TextItem:
+        """The ``k``-th label showing ``text``: the one already on the plot when there is one
+        (making TextItems and adding them to the scene is what costs, not moving them)."""
+        if k < len(self.items):
+            t = self.items[k]
+            if t.textItem.toPlainText() != text:
+                t.setText(text, color=self.colour)
+            return t
+        t = pg.TextItem(text, color=self.colour, anchor=(0, 0), fill=self.fill)
+        t.setFont(self.font)
+        t.setZValue(30)
+        self.plot.addItem(t)
+        self.items.append(t)
+        return t
+
+    def keep(self, n: int) -> None:
+        """Remove the labels after the first ``n``."""
+        for t in self.items[n:]:
+            self.plot.removeItem(t)
+        del self.items[n:]
+
 
 def place_labels(plot: pg.PlotItem, groups: list[Labels], markers_xy=(), avoid=()) -> None:
     """Redraw every group's labels at free places (see module docstring).
@@ -105,15 +126,14 @@ def place_labels(plot: pg.PlotItem, groups: list[Labels], markers_xy=(), avoid=(
                for m in marks]
     placed: list[QRectF] = [QRectF(r) for r in avoid]
     for g in groups:
-        g.clear()
         if not g.names:
+            g.keep(0)
             continue
         px = np.array([[q.x(), q.y()] for q in
                        (vb.mapViewToScene(QPointF(float(x), float(y))) for x, y in g.xy)])
-        for text, k in merge_close(g.names, px):
-            t = pg.TextItem(text, color=g.colour, anchor=(0, 0), fill=g.fill)
-            t.setFont(g.font)
-            t.setZValue(30)
+        shown = merge_close(g.names, px)
+        for n, (text, k) in enumerate(shown):
+            t = g.item(n, text)
             size = t.textItem.boundingRect()
             w, h = size.width(), size.height()
             p = QPointF(px[k, 0], px[k, 1])
@@ -131,8 +151,7 @@ def place_labels(plot: pg.PlotItem, groups: list[Labels], markers_xy=(), avoid=(
                     break
             placed.append(best)
             t.setPos(vb.mapSceneToView(best.topLeft()))
-            plot.addItem(t)
-            g.items.append(t)
+        g.keep(len(shown))
 
 
 def legend_below(plot: pg.PlotItem, size: str = "8pt") -> pg.LegendItem:

@@ -84,7 +84,11 @@ class VerifyPage(FlowPage):
         self.current: tuple | None = None
         self._moving: int | None = None
         self.checks: list = []
+        #: The background run locating the tag on the points (0: none).
+        self.check_run = 0
         ctx.hands.finished.connect(self._placed)
+        ctx.fitter.finished.connect(self._checked)
+        ctx.fitter.failed.connect(self._check_failed)
 
     # --- input ---------------------------------------------------------------------------
     def _browse(self) -> None:
@@ -159,11 +163,22 @@ class VerifyPage(FlowPage):
             self._next()
 
     def _finish(self) -> None:
+        """Every point recorded: locate the tag on each in the background (never on this
+        thread); :meth:`_checked` shows the result."""
         ctx = self.ctx
         out = ctx.aligned
-        self.checks = verify.check_all(out.result, ctx.collector.snapshot(), ctx.session.calibrations,
-                                       ctx.bias_shape(), ctx.anchors, ctx.tags[0], self.points,
-                                       out.sigma_one_m)
+        self.progress.set(1.0, "locating the tag on every point ...")
+        self.check_run = ctx.fitter.start(verify.check_all, out.result, ctx.collector.snapshot(),
+                                          dict(ctx.session.calibrations), ctx.bias_shape(),
+                                          list(ctx.anchors), ctx.tags[0], self.points,
+                                          out.sigma_one_m)
+
+    def _checked(self, run_id: int, checks) -> None:
+        if run_id != self.check_run or run_id == 0:
+            return
+        self.check_run = 0
+        ctx = self.ctx
+        self.checks = checks
         ctx.verification = self.checks
         ctx.session.verification = tuple((c.id, c.passed) for c in self.checks)
         for r, c in enumerate(self.checks):
@@ -179,10 +194,24 @@ class VerifyPage(FlowPage):
         self.progress.idle(verify.summary(self.checks))
         self.busy = False
         self.measure_button.setEnabled(True)
+        self.tick()
+
+    def _check_failed(self, run_id: int, message: str) -> None:
+        if run_id != self.check_run or run_id == 0:
+            return
+        self.check_run = 0
+        self.summary.setText(f"<span style='color:#b71c1c'>The points could not be located: "
+                             f"{message}</span>")
+        self.progress.idle("locating the points failed")
+        self.busy = False
+        self.measure_button.setEnabled(True)
 
     def cancel(self) -> None:
         if self.current is not None:
             self.ctx.collector.end_stop(time.monotonic())
+        if self.check_run:
+            self.ctx.fitter.cancel()
+            self.check_run = 0
         self.queue, self.current, self._moving = [], None, None
         self.busy = False
         self.measure_button.setEnabled(True)
@@ -194,5 +223,5 @@ class VerifyPage(FlowPage):
             return
         if self.points is None:
             self.set_points(autopilot_points(self.ctx.site))
-        if not self.queue and self.ctx.session.verification is None:
+        if not self.queue and not self.check_run and self.ctx.session.verification is None:
             self.measure()

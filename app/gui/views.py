@@ -124,6 +124,7 @@ class _View(pg.PlotWidget):
             # the data alone sets the range (not the labels of the previous placement)
             self.getViewBox().autoRange(padding=0.1, items=self.data_items())
             self._relabel = True
+            return  # the labels on the next tick: one event-loop pass does not do both
         if self._relabel:
             self._relabel = False
             fit_legend(self.legend, self.getViewBox().width())
