@@ -56,9 +56,12 @@ class Autopilot(QObject):
             self.wizard.ctx.export_dir = self.shots
             self.wizard.page_of(PageId.EXPORT).folder.setText(str(self.shots))
         QTimer.singleShot(300, self._enter)
-        self.watch.start()
 
     def _enter(self) -> None:
+        if not self.watch.timer.isActive() and not self.finished:
+            # from the first page on: the window's construction and first appearance (style,
+            # layout of every page) come before and are not the pages' work
+            self.watch.start()
         self._page = self.wizard.currentPage()
         pid = PageId(self.wizard.currentId())
         print(f"uwbc wizard: autopilot on page {int(pid)} {pid.name.lower()}", file=sys.stderr,

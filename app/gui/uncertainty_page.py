@@ -142,18 +142,25 @@ class UncertaintyPage(FlowPage):
                                  f"from {out.rows} ranges.",
                                  stop_ids=[k for k, r in zip(res.ids, res.roles) if r == "tag"])
             self.elevation.set_data(m.anchor_ids, m.anchors_m, stops, m.xz_axes_m, m.xz_angle_rad)
+        # what did not change is left alone: every changed text re-lays the page out
         ranges = [o for o in res.outliers if o.coord is None]
-        self.outliers.setRowCount(len(ranges))
+        if self.outliers.rowCount() != len(ranges):
+            self.outliers.setRowCount(len(ranges))
         for r, o in enumerate(ranges):
             for c, text in enumerate((f"{o.from_id} - {o.to_id}", f"{o.range_m:.3f}",
                                       f"{o.residual_m:+.3f}")):
-                self.outliers.setItem(r, c, QTableWidgetItem(text))
+                item = self.outliers.item(r, c)
+                if item is None:
+                    self.outliers.setItem(r, c, QTableWidgetItem(text))
+                elif item.text() != text:
+                    item.setText(text)
         sig = [np.sqrt(np.diag(res.marginals_m2[k])) for k, r in enumerate(res.roles) if r == "anchor"]
         worst = np.max(np.array(sig), axis=0) if sig else np.full(3, np.nan)
-        self.status.setText(
-            f"sigma_UWB of one range {res.sigma_uwb_m:.3f} m. Worst anchor 1-sigma: "
-            f"x {worst[0]:.3f}, y {worst[1]:.3f}, z {worst[2]:.3f} m "
-            "(height is the least certain when anchors share a height).")
+        text = (f"sigma_UWB of one range {res.sigma_uwb_m:.3f} m. Worst anchor 1-sigma: "
+                f"x {worst[0]:.3f}, y {worst[1]:.3f}, z {worst[2]:.3f} m "
+                "(height is the least certain when anchors share a height).")
+        if self.status.text() != text:
+            self.status.setText(text)
 
     def _failed(self, run_id: int, message: str) -> None:
         if run_id == self.solve_run:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import html
+import math
 import time
 
 from PySide6.QtCore import Qt, QTimer, Signal
@@ -16,6 +17,8 @@ REFRESH_MS = 200
 #: Notes shown before the list is opened ("show all"); few, so that the plots keep their
 #: room at 1000 x 700.
 NOTES_SHOWN = 4
+#: A progress row's words change at most this often [s] (the bar at every step).
+TEXT_EVERY_S = 0.25
 #: The message line shows this many of the newest messages.
 MESSAGE_LINES = 3
 
@@ -91,19 +94,27 @@ class ProgressRow(QWidget):
         lay.addWidget(self.elapsed)
         lay.addWidget(self.cancel)
         self._t0: float | None = None
+        self._shown_at = -math.inf
         self.idle()
 
     def begin(self, text: str = "") -> None:
         self._t0 = time.monotonic()
+        self._shown_at = -math.inf
         self.cancel.setEnabled(True)
         self.set(0.0, text)
 
     def set(self, fraction: float, text: str = "") -> None:
+        """The bar at ``fraction``; ``text`` and the elapsed time shown at most every
+        TEXT_EVERY_S (a new text can re-lay the page out: not at every step of a solve)."""
         self.bar.setValue(int(max(0.0, min(1.0, fraction)) * 1000))
-        if text:
+        now = time.monotonic()
+        if now - self._shown_at < TEXT_EVERY_S:
+            return
+        self._shown_at = now
+        if text and text != self.text.text():
             self.text.setText(text)
         if self._t0 is not None:
-            self.elapsed.setText(f"{time.monotonic() - self._t0:5.1f} s")
+            self.elapsed.setText(f"{now - self._t0:5.1f} s")
 
     def idle(self, text: str = "") -> None:
         """Nothing running: ``text`` says how the last run ended (the clock stops showing)."""

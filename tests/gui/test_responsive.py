@@ -44,16 +44,11 @@ def watched(qapp, tmp_path_factory):
     return pilot.watch
 
 
-@pytest.mark.xfail(strict=False, reason="known: the topology page's label placement, the verify "
-                   "page and the export page's report.pdf (drawn on the GUI thread) take 50-200 ms")
 def test_the_step_pages_never_keep_the_gui_thread_busy_for_50_ms(watched):
     assert watched.beats > 1000  # it watched the whole run
     slow = sorted(watched.slow, reverse=True)
     assert not [p for _, p in slow if p != "uncertainty"], (watched.summary(), slow[:10])
 
 
-@pytest.mark.xfail(strict=False, reason="known: on the uncertainty page a new map costs 70-100 ms "
-                   "of GUI time (pyqtgraph redraw and paint of the heatmap and elevation views "
-                   "in one event-loop pass)")
 def test_no_gui_thread_call_takes_more_than_50_ms(watched):
     assert watched.worst_cpu_s <= LIMIT_S, (watched.summary(), sorted(watched.slow)[-10:])
