@@ -94,6 +94,13 @@ class CommissioningWizard(QWizard):
                 if v is not None:
                     v.stop()
         self.ctx.shutdown()
+        # The plots go before the window, each on its own (from the event loop). Deleted with
+        # the rest of the window, a pyqtgraph scene is torn down while the widgets around it
+        # are half gone, and its items' Python overrides run on dead objects (a crash).
+        import pyqtgraph as pg
+
+        for v in self.findChildren(pg.GraphicsView):
+            v.deleteLater()
 
     def may_close(self) -> bool:
         """True when nothing unsaved would be left behind, or the technician says so."""
