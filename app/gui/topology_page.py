@@ -218,7 +218,7 @@ class TopologyPage(FlowPage):
             self.progress.idle(f"{step.recorded[-1]} recorded" if step.recorded else "")
         if step.solve_wanted > self.solved_stops and not self.ctx.solver.busy:
             self.solved_stops = step.solve_wanted
-            self._solve()
+            self.solve()
         if self.runner.auto and not step.todo:
             self.runner.auto = False
         text = step.instruction()
@@ -234,7 +234,8 @@ class TopologyPage(FlowPage):
         self._fill(self.ctx.session.stops)
         self.show_floor_plan()
 
-    def _solve(self) -> None:
+    def solve(self) -> None:
+        """Solve the topology from what was recorded, in the background (drawn when done)."""
         self.solve_run = self.ctx.solve(surveyed=False)
         self.solve_label.setText("solving the topology in the background ...")
 

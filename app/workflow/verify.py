@@ -185,8 +185,16 @@ def check_all(result, ex: Exchanges, cals, shape, anchors, tag: str, points: Poi
 def point_has_data(ex: Exchanges, name: str, anchors, tag: str) -> bool:
     """The tag on point ``name`` has enough ranges to enough anchors to be located (the rule
     that ends a point after its dwell, in the wizard and the CLI; a gateway delivers late)."""
-    st = rg.stop_statuses(ex, anchors, [tag]).get(name)
-    return st is not None and st.anchors_with(2 * MIN_RANGES) >= min(len(anchors), MIN_ANCHORS)
+    anchors = list(anchors)
+    if name not in ex.stops or tag not in ex.ids or not len(ex):
+        return False
+    here = ex.stop == ex.stops.index(name)  # one pass over the rows (the wizard asks often)
+    ti = ex.ids.index(tag)
+    a, b = ex.a[here], ex.b[here]
+    other = np.where(a == ti, b, a)[(a == ti) | (b == ti)]
+    counts = np.bincount(other, minlength=len(ex.ids))
+    have = sum(1 for d in anchors if d in ex.ids and counts[ex.ids.index(d)] >= 2 * MIN_RANGES)
+    return have >= min(len(anchors), MIN_ANCHORS)
 
 
 def measure(sim, station, usb_ids, tag: str, anchors, points: Points, *, dwell_s: float,
