@@ -28,10 +28,9 @@ MAX_JSON_DEPTH = 32
 _MAX_INT = 2**63
 
 
-def read_bytes(path: str | os.PathLike[str], what: str = "file",
-               max_bytes: int = MAX_TEXT_BYTES) -> bytes:
-    """The bytes of a regular file of at most ``max_bytes``; InputError naming it otherwise."""
-    p = Path(path)
+def _open_regular(p: Path, what: str, max_bytes: int) -> int:
+    """A read-only descriptor of ``p``, a regular file of at most ``max_bytes`` (by its size
+    now; the readers also count what they read); InputError naming it otherwise."""
     try:
         fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except FileNotFoundError:
@@ -49,6 +48,21 @@ def read_bytes(path: str | os.PathLike[str], what: str = "file",
         if st.st_size > max_bytes:
             raise InputError(f"{p}: {st.st_size} bytes, larger than the {max_bytes} a {what} "
                              "may have")
+    except OSError as exc:
+        os.close(fd)
+        raise InputError(f"{p}: cannot read ({exc.strerror})") from None
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def read_bytes(path: str | os.PathLike[str], what: str = "file",
+               max_bytes: int = MAX_TEXT_BYTES) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes``; InputError naming it otherwise."""
+    p = Path(path)
+    fd = _open_regular(p, what, max_bytes)
+    try:
         chunks, total = [], 0
         while True:
             chunk = os.read(fd, 1 << 20)
@@ -74,23 +88,8 @@ def iter_lines(path: str | os.PathLike[str], what: str = "file",
     Lines end at a line feed only, as in the text :func:`read_text` returns.
     """
     p = Path(path)
-    try:
-        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    except FileNotFoundError:
-        raise InputError(f"{p}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{p}: is a directory, expected a {what}") from None
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read ({exc.strerror})") from None
+    fd = _open_regular(p, what, max_bytes)
     with os.fdopen(fd, "rb", buffering=1 << 20) as fh:
-        st = os.fstat(fd)
-        if stat.S_ISDIR(st.st_mode):
-            raise InputError(f"{p}: is a directory, expected a {what}")
-        if not stat.S_ISREG(st.st_mode):
-            raise InputError(f"{p}: not a regular file (a device or pipe), expected a {what}")
-        if st.st_size > max_bytes:
-            raise InputError(f"{p}: {st.st_size} bytes, larger than the {max_bytes} a {what} "
-                             "may have")
         total = 0
         try:
             for number, raw in enumerate(fh, start=1):

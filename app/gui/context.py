@@ -306,14 +306,22 @@ class Commissioning(QObject):
     def set_ranging(self, active) -> None:
         """Only ``active`` devices range (a pair on the bench); None: every device."""
         want = set(self.ranging) if active is None else set(active)
+        switch = []
         for dev in self.ranging:
             on = dev in want
             if self._ranging_on.get(dev, True) != on:
                 if self.hub.on_port(dev):
                     self.hub.set_ranging(dev, on)
-                elif self.sim is not None:  # radio-only: the technician switches it
-                    self.sim.request("power", id=dev, on=on)
+                else:
+                    switch.append((dev, on))
                 self._ranging_on[dev] = on
+        if switch and self.sim is not None:
+            # radio-only devices: the technician switches them, off the GUI thread, in turn
+            self.hands.start(self._power, switch)
+
+    def _power(self, switch) -> None:
+        for dev, on in switch:
+            self.sim.request("power", id=dev, on=on)
 
     def new_phase(self) -> Collector:
         """Start collecting afresh (the devices were moved: calibration is over)."""
