@@ -169,6 +169,10 @@ class HeatmapView(QWidget):
     def stop(self) -> None:
         self.timer.stop()
 
+    def settled(self) -> bool:
+        """Nothing left to draw or to label (a redraw, resize or zoom is pending otherwise)."""
+        return not self._dirty and not self._relabel
+
     def text_items(self) -> list[pg.TextItem]:
         """The labels on the map now (for the readability checks)."""
         return self.anchor_labels.items + self.stop_labels.items

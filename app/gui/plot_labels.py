@@ -4,7 +4,9 @@ legend outside the data, and a scale bar for enlarged ellipses.
 Labels are placed in pixels (scene coordinates) after the view's range is known: each label
 tries eight positions around its point at growing distances and takes the first one that
 overlaps no label placed before, no marker and stays inside the plot; points closer than a
-few pixels share one label ("A1, A4"). The views call :func:`place_labels` on every redraw
+few pixels share one label ("A1, A4"). When every place within GAPS_PX covers a label,
+places further out are tried; when none is free either, the group is placed again with points
+farther apart sharing labels ("8, 10"), so that labels do not sit on each other. The views call :func:`place_labels` on every redraw
 and whenever the view is resized or its range changes.
 """
 
@@ -25,6 +27,10 @@ MARKER_PX = 7.0
 MERGE_PX = 9.0
 #: Distances [px] of a label's corner from its point, tried in turn.
 GAPS_PX = (3.0, 12.0, 24.0, 40.0)
+#: Further distances [px], tried only when every place at GAPS_PX covers another label.
+FAR_GAPS_PX = (56.0, 76.0, 100.0)
+#: Placements tried with a growing merge distance before labels may cover each other.
+MERGE_ROUNDS = 6
 
 
 def label_font(point_size: int = 9, bold: bool = True) -> QFont:
@@ -34,9 +40,9 @@ def label_font(point_size: int = 9, bold: bool = True) -> QFont:
     return font
 
 
-def _candidates(p: QPointF, w: float, h: float):
+def _candidates(p: QPointF, w: float, h: float, gaps=GAPS_PX):
     """(distance [px], rectangle) of a w x h label around point p, nearest first."""
-    for d in GAPS_PX:
+    for d in gaps:
         for dx, dy in ((d, -d - h), (-d - w, -d - h), (d, d), (-d - w, d),
                        (d + 2, -h / 2), (-d - 2 - w, -h / 2), (-w / 2, -d - 2 - h), (-w / 2, d + 2)):
             yield d, QRectF(p.x() + dx, p.y() + dy, w, h)
@@ -51,12 +57,12 @@ def _overlap(r: QRectF, others) -> float:
     return area
 
 
-def merge_close(names, xy_px: np.ndarray) -> list[tuple[str, int]]:
-    """[(label text, index of the point it is drawn at)]: points within MERGE_PX share one."""
+def merge_close(names, xy_px: np.ndarray, merge_px: float = MERGE_PX) -> list[tuple[str, int]]:
+    """[(label text, index of the point it is drawn at)]: points within ``merge_px`` share one."""
     out: list[tuple[list[str], int]] = []
     for k, name in enumerate(names):
         for group in out:
-            if np.hypot(*(xy_px[k] - xy_px[group[1]])) < MERGE_PX:
+            if np.hypot(*(xy_px[k] - xy_px[group[1]])) < merge_px:
                 group[0].append(name)
                 break
         else:
@@ -133,27 +139,56 @@ def place_labels(plot: pg.PlotItem, groups: list[Labels], markers_xy=(), avoid=(
             continue
         px = np.array([[q.x(), q.y()] for q in
                        (vb.mapViewToScene(QPointF(float(x), float(y))) for x, y in g.xy)])
-        shown = merge_close(g.names, px)
-        for n, (text, k) in enumerate(shown):
-            t = g.item(n, text)
-            size = t.textItem.boundingRect()
-            w, h = size.width(), size.height()
-            p = QPointF(px[k, 0], px[k, 1])
-            own = QRectF(p.x() - MARKER_PX, p.y() - MARKER_PX, 2 * MARKER_PX, 2 * MARKER_PX)
-            others = [b for b in blocked if b != own]
-            best, best_cost = None, math.inf
-            for gap, r in _candidates(p, w, h):
-                outside = 0.0 if bounds.contains(r) else 4 * w * h
-                # a label far from its point is read as another point's: distance costs too
-                cost = (4 * _overlap(r, placed) + 0.5 * _overlap(r, others) + outside
-                        + 8.0 * (gap - GAPS_PX[0]))
-                if cost < best_cost:
-                    best, best_cost = r, cost
-                if cost == 0:
-                    break
-            placed.append(best)
-            t.setPos(vb.mapSceneToView(best.topLeft()))
-        g.keep(len(shown))
+        merge_px = MERGE_PX
+        for attempt in range(MERGE_ROUNDS):
+            rects = _place_group(g, px, merge_px, placed, blocked, bounds)
+            if rects is not None or attempt == MERGE_ROUNDS - 1:
+                break
+            merge_px *= 1.6  # crowded: nearby points share labels, then try again
+        if rects is None:  # the last round, placed whatever it costs
+            rects = _place_group(g, px, merge_px, placed, blocked, bounds, force=True)
+        for t, r in zip(g.items, rects):
+            t.setPos(vb.mapSceneToView(r.topLeft()))
+        placed.extend(rects)
+        g.keep(len(rects))
+
+
+def _place_group(g: Labels, px: np.ndarray, merge_px: float, placed, blocked, bounds: QRectF,
+                 force: bool = False) -> list[QRectF] | None:
+    """The rectangles of the group's labels (points within ``merge_px`` sharing one); None
+    when one of them finds no place clear of the other labels (unless ``force``)."""
+    rects: list[QRectF] = []
+    for n, (text, k) in enumerate(merge_close(g.names, px, merge_px)):
+        t = g.item(n, text)
+        size = t.textItem.boundingRect()
+        w, h = size.width(), size.height()
+        p = QPointF(px[k, 0], px[k, 1])
+        own = QRectF(p.x() - MARKER_PX, p.y() - MARKER_PX, 2 * MARKER_PX, 2 * MARKER_PX)
+        others = [b for b in blocked if b != own]
+        taken = placed + rects
+        best = _best_place(p, w, h, taken, others, bounds, GAPS_PX)
+        if _overlap(best, taken) > 0:  # look further out
+            best = _best_place(p, w, h, taken, others, bounds, GAPS_PX + FAR_GAPS_PX)
+            if _overlap(best, taken) > 0 and not force:
+                return None
+        rects.append(best)
+    return rects
+
+
+def _best_place(p: QPointF, w: float, h: float, placed, others, bounds: QRectF, gaps) -> QRectF:
+    """The cheapest of the candidate rectangles around ``p`` (overlaps, leaving the plot and
+    distance from the point all cost)."""
+    best, best_cost = None, math.inf
+    for gap, r in _candidates(p, w, h, gaps):
+        outside = 0.0 if bounds.contains(r) else 4 * w * h
+        # a label far from its point is read as another point's: distance costs too
+        cost = (4 * _overlap(r, placed) + 0.5 * _overlap(r, others) + outside
+                + 8.0 * (gap - gaps[0]))
+        if cost < best_cost:
+            best, best_cost = r, cost
+        if cost == 0:
+            break
+    return best
 
 
 def legend_below(plot: pg.PlotItem, size: str = "8pt") -> pg.LegendItem:

@@ -175,6 +175,11 @@ def render(wizard, outcomes, size: tuple[int, int], out_dir: Path, tag: str) -> 
         _settle(app)
         page.tick()
         _settle(app, 150)
+        # the labels are placed a timer tick after the last resize or zoom: wait for that
+        views = [v for v in plots_of(page).values() if hasattr(v, "settled")]
+        _wait(app, lambda: all(v.settled() for v in views), "the plot labels")
+        _settle(app, 100)
+        _wait(app, lambda: all(v.settled() for v in views), "the plot labels")
         name = f"{int(pid):02d}-{pid.name.lower()}"
         wizard.grab().save(str(out_dir / f"{tag}-{name}.png"))
         found = widget_problems(wizard) + sibling_problems(wizard)

@@ -72,7 +72,7 @@ def test_the_views_show_what_the_solve_found(sim_wizard, outcomes, tmp_path):
     sc, rel, ali = outcomes
     screens.render(sim_wizard, outcomes, SIZES[1], tmp_path, "v")
     plan = sim_wizard.page_of(PageId.TOPOLOGY).plan
-    texts = {t.textItem.toPlainText() for t in plan.text_items()}
+    texts = {n for t in plan.text_items() for n in t.textItem.toPlainText().split(", ")}
     stops = [d for d in rel.result.ids if "@" in d]
     # every anchor and every stop is labelled (stops by their number), nothing twice
     assert {d for d in rel.result.ids if d.startswith("A")} <= texts
@@ -130,6 +130,36 @@ def test_crowded_labels_do_not_overlap(qtbot):
     assert all(f"A{k + 1}" in words for k in range(6))
     assert plot_problems("elevation", view) == []
     view.stop()
+
+
+def test_a_cluster_with_no_free_place_still_has_no_label_on_another(qtbot):
+    """Forty stops within 5 m in a 40 m plot 300 px wide: not every label finds a free place;
+    nearby points then share labels, none is lost and none covers another."""
+    from app.gui.plot_labels import Labels, place_labels
+
+    pw = pg.PlotWidget()
+    qtbot.addWidget(pw)
+    pw.resize(300, 220)
+    pw.show()
+    pw.setAspectLocked(True)
+    xy = np.random.default_rng(1).uniform(-5, 5, (40, 2))
+    pw.plot(xy[:, 0], xy[:, 1], pen=None, symbol="o")
+    pw.getViewBox().disableAutoRange()
+    pw.setXRange(-20, 20, padding=0)
+    qtbot.wait(100)
+    names = [str(k + 1) for k in range(40)]
+    labels = Labels(pw.getPlotItem(), "#6a1b9a", point_size=8, bold=False)
+    labels.set(names, xy)
+    place_labels(pw.getPlotItem(), [labels])
+    assert text_item_problems("cluster", labels.items) == []
+    shown = [n for t in labels.items for n in t.textItem.toPlainText().split(", ")]
+    assert sorted(shown, key=int) == names
+    # more sharing than the fixed merge distance alone gives: the case this test is about
+    from app.gui.plot_labels import merge_close
+
+    px = np.array([[q.x(), q.y()] for q in (pw.getViewBox().mapViewToScene(pg.Point(*p))
+                                             for p in xy)])
+    assert len(labels.items) < len(merge_close(names, px))
 
 
 def test_the_checks_find_clipped_text_and_overlapping_labels(qtbot):
