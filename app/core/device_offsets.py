@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from typing import Callable
 
 import numpy as np
 
-from app.core import links
+from app.core import links, topology_heights
 from app.core.ranging_data import RangeData, Survey, canonical, pair_table
 from app.errors import InputError
 
@@ -238,15 +239,15 @@ def notes(est: OffsetEstimate) -> list[str]:
     return out
 
 
-def solve(data: RangeData, survey: Survey | None, opts, progress=None, should_stop=None):
-    """:func:`app.core.topology.solve_topology` with one range offset per device (see the
-    module docstring); the result carries the :class:`OffsetEstimate` in ``device_offsets``."""
-    from app.core import topology, topology_heights
-
+def solve(data: RangeData, survey: Survey | None, opts, progress=None, should_stop=None, *,
+          solve_topology: Callable):
+    """``solve_topology`` (:func:`app.core.topology.solve_topology`, passed in by it, so that
+    this module does not import the solver) with one range offset per device (see the module
+    docstring); the result carries the :class:`OffsetEstimate` in ``device_offsets``."""
     base = replace(opts, device_offsets=False, range_offset=False)
     data = canonical(data)
     # the outliers are decided with one common offset, the model nearest to this one
-    first = topology.solve_topology(data, survey, replace(base, range_offset=True), None,
+    first = solve_topology(data, survey, replace(base, range_offset=True), None,
                                     should_stop)
     if not first.success:
         return first
@@ -257,6 +258,6 @@ def solve(data: RangeData, survey: Survey | None, opts, progress=None, should_st
     est = estimate(data, sv, first, opts.sigma_ga_m)
     log.info("device offsets: %s", ", ".join(f"{o.device_id} {o.offset_m:+.3f}"
                                              for o in est.offsets))
-    res = topology.solve_topology(corrected(data, est), survey, base, progress, should_stop)
+    res = solve_topology(corrected(data, est), survey, base, progress, should_stop)
     return replace(res, device_offsets=est, warnings=tuple(res.warnings) + tuple(notes(est)),
                    options={**res.options, "device_offsets": True})

@@ -15,6 +15,7 @@ from typing import Callable
 
 import numpy as np
 
+from app.core import device_offsets
 from app.core import geometry as geo
 from app.core import links, nls, outliers
 from app.core import topology_heights as heights
@@ -90,8 +91,8 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
     """
     opts = options or SolveOptions()
     if opts.device_offsets and not _depth:
-        from app.core import device_offsets
-        return device_offsets.solve(data, survey, opts, progress, should_stop)
+        return device_offsets.solve(data, survey, opts, progress, should_stop,
+                                    solve_topology=solve_topology)
     _progress(progress, 0.0, "checking the measurements")
     if not _depth:
         data = canonical(data)      # any row order and link direction: the same result
