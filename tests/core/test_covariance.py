@@ -38,12 +38,14 @@ def _dense(m, x, b, weight):
 
 
 @pytest.mark.parametrize("offset", [False, True])
-@pytest.mark.parametrize("path", ["dense", "blocks", "sparse"])
+@pytest.mark.parametrize("path", ["dense", "blocks", "tiled", "tiled-groups"])
 def test_schur_covariance_leverage_and_step_match_dense(offset, path, monkeypatch):
     if path != "dense":
         monkeypatch.setattr(cov, "_DENSE_UP_TO", 0)
-    if path == "sparse":
+    if path.startswith("tiled"):
         monkeypatch.setattr(cov, "_SPARSE_ABOVE", 0)
+    if path == "tiled-groups":
+        monkeypatch.setattr(cov, "_GROUP_TAGS", 2)     # many groups sharing anchors
     sc = scenarios.hall(11, survey="corners+heights")
     m, truth = _model(sc, offset)
     rng = np.random.default_rng(0)
@@ -86,3 +88,22 @@ def test_leverages_of_active_ranges_sum_to_the_parameter_count(dense, monkeypatc
     c = cov.covariance(cov.build(lin, np.ones(m.n_obs)))
     assert c.leverage.sum() == pytest.approx(3 * m.n, rel=1e-9)
     assert np.all((c.leverage > 0) & (c.leverage < 1))
+
+
+@pytest.mark.parametrize("offset", [False, True])
+def test_tiled_schur_term_equals_the_sparse_product(offset, monkeypatch):
+    """The grouped dense products give N_KE M N_EK of the former one-sparse-product form,
+    for groups of every size (a group of 3 leaves a remainder group)."""
+    monkeypatch.setattr(cov, "_DENSE_UP_TO", 0)
+    sc = scenarios.hall(11, survey="corners+heights")
+    m, truth = _model(sc, offset)
+    lin = nls.linearise(m, truth + np.random.default_rng(1).normal(0, 0.05, truth.shape), 0.0)
+    neq = cov.build(lin, np.ones(m.n_obs))
+    inv = cov._block_inverse(neq.n_ee)
+    ref = cov._schur_sparse(lin, neq.link_w, inv)
+    assert np.abs(ref).max() > 0
+    for group in (1, 3, 1000):
+        monkeypatch.setattr(cov, "_GROUP_TAGS", group)
+        cov._plans.clear()
+        got = cov._schur_tiled(lin, neq.link_w, inv)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
