@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from app.core import covariance as cov
-from app.core import nls
+from app.core import nls, schur_groups
 from tests.fixtures import scenarios
 from app.core.ranging_data import pair_table
 
@@ -45,7 +45,7 @@ def test_schur_covariance_leverage_and_step_match_dense(offset, path, monkeypatc
     if path.startswith("tiled"):
         monkeypatch.setattr(cov, "_SPARSE_ABOVE", 0)
     if path == "tiled-groups":
-        monkeypatch.setattr(cov, "_GROUP_TAGS", 2)     # many groups sharing anchors
+        monkeypatch.setattr(schur_groups, "GROUP_TAGS", 2)     # many groups sharing anchors
     sc = scenarios.hall(11, survey="corners+heights")
     m, truth = _model(sc, offset)
     rng = np.random.default_rng(0)
@@ -100,10 +100,10 @@ def test_tiled_schur_term_equals_the_sparse_product(offset, monkeypatch):
     lin = nls.linearise(m, truth + np.random.default_rng(1).normal(0, 0.05, truth.shape), 0.0)
     neq = cov.build(lin, np.ones(m.n_obs))
     inv = cov._block_inverse(neq.n_ee)
-    ref = cov._schur_sparse(lin, neq.link_w, inv)
+    ref = schur_groups.schur_term_sparse(lin, neq.link_w, inv)
     assert np.abs(ref).max() > 0
     for group in (1, 3, 1000):
-        monkeypatch.setattr(cov, "_GROUP_TAGS", group)
-        cov._plans.clear()
-        got = cov._schur_tiled(lin, neq.link_w, inv)
+        monkeypatch.setattr(schur_groups, "GROUP_TAGS", group)
+        schur_groups._plans.clear()
+        got = schur_groups.schur_term(lin, neq.link_w, inv)
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
