@@ -24,10 +24,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
-from scipy.stats import chi2 as chi2_dist
-from scipy.stats import norm
 
 from app.core.survey_units import (HEIGHT_RANGE_M, MAX_SPAN_M, UNITS, UnitFinding,  # noqa: F401
                                    survey_units)
@@ -112,6 +108,53 @@ class _Fit:
     cost: float
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices [v]x of rows v (k, 3) -> (k, 3, 3)."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], -1),
+                     np.stack([v[:, 2], z, -v[:, 0]], -1),
+                     np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
+
+
+def _rotation(w: np.ndarray) -> np.ndarray:
+    """The rotation matrix of rotation vector ``w`` (Rodrigues)."""
+    angle = float(np.linalg.norm(w))
+    k = _skew(w[None] / angle)[0] if angle > 0 else np.zeros((3, 3))
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+def _rigid_refine(src: np.ndarray, sv: np.ndarray, w: np.ndarray, mask: np.ndarray,
+                  r: np.ndarray, t: np.ndarray, max_iter: int = 50) -> tuple:
+    """R, t minimising sum over ``mask`` of ((R src + t - sv) w)^2 from the start (r, t):
+    Gauss-Newton on a rotation increment (R <- exp([dw]x) R), a halved step where the
+    cost would rise. Six unknowns: a few milliseconds, no optimiser library."""
+    target = np.nan_to_num(sv)
+
+    def cost(rr, tt):
+        return float(((((src @ rr.T) + tt - target) * w)[mask] ** 2).sum())
+
+    now = cost(r, t)
+    for _ in range(max_iter):
+        placed = src @ r.T
+        e = ((placed + t - target) * w)[mask]
+        jac = np.concatenate([-_skew(placed), np.broadcast_to(np.eye(3), (len(src), 3, 3))],
+                             axis=2) * w[:, :, None]                        # (k, 3, 6)
+        jm = jac[mask]
+        step = np.linalg.lstsq(jm, -e, rcond=None)[0]
+        for frac in (1.0, 0.5, 0.25, 0.125):
+            rn, tn = _rotation(frac * step[:3]) @ r, t + frac * step[3:]
+            new = cost(rn, tn)
+            if new <= now:
+                break
+        else:
+            break
+        r, t, done = rn, tn, now - new <= 1e-15 * max(now, 1.0)
+        now = new
+        if done or np.abs(step).max() < 1e-12:
+            break
+    return r, t
+
+
 def _fit(rel: np.ndarray, sv: np.ndarray, tol: np.ndarray, use: np.ndarray) -> _Fit | None:
     """Rigid fit (mirror allowed) of ``rel`` onto the rows ``use`` of ``sv``."""
     full = use & np.all(np.isfinite(sv), axis=1)
@@ -122,15 +165,8 @@ def _fit(rel: np.ndarray, sv: np.ndarray, tol: np.ndarray, use: np.ndarray) -> _
         src = rel * np.array([1.0, 1.0, mirror])
         r0, t0 = _kabsch(src[full], sv[full])
         mask = np.isfinite(sv) & use[:, None]
-        w = 1.0 / tol
-
-        def res(p, src=src, mask=mask, w=w):
-            placed = Rotation.from_rotvec(p[:3]).apply(src) + p[3:]
-            return ((placed - np.nan_to_num(sv)) * w)[mask]
-
-        p0 = np.concatenate([Rotation.from_matrix(r0).as_rotvec(), t0])
-        sol = least_squares(res, p0, method="lm")
-        placed = Rotation.from_rotvec(sol.x[:3]).apply(src) + sol.x[3:]
+        r, t = _rigid_refine(src, sv, 1.0 / tol, mask, r0, t0)
+        placed = src @ r.T + t
         e = np.where(np.isfinite(sv), (placed - np.nan_to_num(sv)) / tol, 0.0)
         norm2 = (e ** 2).sum(1)
         cost = float(norm2[use].sum())
@@ -141,8 +177,10 @@ def _fit(rel: np.ndarray, sv: np.ndarray, tol: np.ndarray, use: np.ndarray) -> _
 
 def _limit(dof: np.ndarray, k: float) -> np.ndarray:
     """chi2 of ``dof`` coordinates at the two-sided k-sigma probability."""
-    p = 1.0 - 2.0 * norm.sf(k)
-    return np.where(dof > 0, chi2_dist.ppf(p, np.maximum(dof, 1)), np.inf)
+    from scipy.special import chdtri, ndtr  # the two functions, not scipy.stats (0.6 s)
+
+    tail = 2.0 * float(ndtr(-k))                 # two-sided k-sigma tail, 1 - p
+    return np.where(dof > 0, chdtri(np.maximum(dof, 1), tail), np.inf)
 
 
 def _consistent(f: _Fit, use: np.ndarray, k: float) -> bool:
