@@ -126,7 +126,17 @@ def matrix(value: Any, n: int, where: str, *, max_abs: float = 1e6) -> np.ndarra
 
 def covariance(value: Any, n: int, where: str, *, max_var: float = 1e6) -> np.ndarray:
     """An n x n covariance: finite, symmetric and positive semi-definite (within rounding)."""
-    c = matrix(value, n, where, max_abs=max_var)
+    return covariance_array(matrix(value, n, where, max_abs=max_var), where, max_var=max_var)
+
+
+def covariance_array(c: np.ndarray, where: str, *, max_var: float = 1e6) -> np.ndarray:
+    """:func:`covariance` of a matrix already read (finite, square): magnitudes, symmetry
+    and positive semi-definiteness."""
+    n = c.shape[0]
+    if c.size and float(np.max(np.abs(c))) > max_var:
+        i, j = np.unravel_index(int(np.argmax(np.abs(c))), c.shape)
+        raise InputError(f"{where}[{i}][{j}]: {c[i, j]:g} is outside {_bound(-max_var)} ... "
+                         f"{_bound(max_var)}")
     scale = float(np.max(np.abs(c))) if c.size else 0.0
     tol = 1e-6 * scale + 1e-12
     if np.any(np.abs(c - c.T) > tol):

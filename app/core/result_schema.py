@@ -9,15 +9,20 @@ document that passed.
 
 from __future__ import annotations
 
+import base64
 from typing import Any
+
+import numpy as np
 
 from app.core import checks as ck
 from app.core.ids import check_id
 from app.errors import InputError
 
 FORMAT = "uwbc-topology"
-#: Newest result version this reader understands.
-VERSION = 1
+#: Newest result version this reader understands (2: the anchor covariance may be packed).
+VERSION = 2
+#: The encoding of a packed matrix (:func:`pack_matrix`).
+PACKED_ENCODING = "float64-le-base64"
 #: Most devices one result may hold (the joint anchor covariance is 3n x 3n).
 MAX_DEVICES = 1000
 #: Largest variance any covariance entry may have [m^2] (a 1 km standard deviation).
@@ -26,6 +31,37 @@ MAX_VARIANCE_M2 = 1e6
 MAX_SIGMA_UWB_M = 10.0
 
 _D = ck.MAX_DISTANCE_M
+
+
+def pack_matrix(a: np.ndarray) -> dict:
+    """A matrix as ``{"encoding": "float64-le-base64", "shape": [rows, cols], "data": ..}``:
+    its values row by row as little-endian float64, base64 (exact; written in milliseconds)."""
+    a = np.ascontiguousarray(a, dtype="<f8")
+    return {"encoding": PACKED_ENCODING, "shape": list(a.shape),
+            "data": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def unpack_matrix(value: Any, n: int, where: str) -> np.ndarray:
+    """The n x n matrix of a :func:`pack_matrix` object; InputError (one line, ``where``)
+    for a wrong encoding, shape or length, or a value that is not finite."""
+    ck.mapping(value, where)
+    if value.get("encoding") != PACKED_ENCODING:
+        raise InputError(f"{where}.encoding: must be {PACKED_ENCODING!r}, got "
+                         f"{ck.shown(value.get('encoding'))}")
+    if value.get("shape") != [n, n]:
+        raise InputError(f"{where}.shape: expected [{n}, {n}], got {ck.shown(value.get('shape'))}")
+    text = value.get("data")
+    if not isinstance(text, str) or len(text) != 4 * ((8 * n * n + 2) // 3):
+        raise InputError(f"{where}.data: expected the base64 text of {n} x {n} float64 values")
+    try:
+        raw = base64.b64decode(text.encode("ascii"), validate=True)
+    except (ValueError, UnicodeEncodeError):
+        raise InputError(f"{where}.data: not base64 text") from None
+    a = np.frombuffer(raw, dtype="<f8").astype(float).reshape(n, n)
+    if not np.isfinite(a).all():
+        i, j = np.unravel_index(int(np.argmin(np.isfinite(a))), a.shape)
+        raise InputError(f"{where}[{i}][{j}]: not a finite number")
+    return a
 
 
 def _device(d: Any, k: int, source: str) -> tuple[str, str]:
@@ -106,9 +142,14 @@ def check_result_document(doc: Any, source: str = "<result>") -> None:
         check_id(a, f"{source}: anchor_ids[{k}]")
     if a_ids and (sorted(a_ids) != sorted(anchors)):
         raise InputError(f"{source}: 'anchor_ids' does not match the anchors in 'devices'")
-    if doc.get("anchor_covariance") is not None:
-        ck.covariance(doc["anchor_covariance"], 3 * len(a_ids or anchors),
-                      f"{source}: anchor_covariance", max_var=MAX_VARIANCE_M2)
+    cov = doc.get("anchor_covariance")
+    if isinstance(cov, dict):
+        where = f"{source}: anchor_covariance"
+        ck.covariance_array(unpack_matrix(cov, 3 * len(a_ids or anchors), where), where,
+                            max_var=MAX_VARIANCE_M2)
+    elif cov is not None:
+        ck.covariance(cov, 3 * len(a_ids or anchors), f"{source}: anchor_covariance",
+                      max_var=MAX_VARIANCE_M2)
     _outliers(doc, source)
     for k, w in enumerate(ck.array(doc.get("warnings"), f"{source}: warnings", null=True)):
         ck.text(w, f"{source}: warnings[{k}]")

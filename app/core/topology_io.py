@@ -18,13 +18,20 @@ import numpy as np
 
 from app.core import geometry as geo
 from app.core.outputs import write_text
-from app.core.result_schema import check_result_document
+from app.core.result_schema import check_result_document, pack_matrix, unpack_matrix
 from app.core.textfiles import parse_json, read_json
 from app.core.topology import Outlier, TopologyResult
 from app.errors import InputError
 
 FORMAT = "uwbc-topology"
+#: Version written: 1 with every matrix as nested lists, 2 when the anchor covariance is
+#: packed (:data:`PACK_ABOVE`); the reader (app.core.result_schema) takes both.
 VERSION = 1
+PACKED_VERSION = 2
+#: A joint anchor covariance with more entries than this is written packed (base64 of its
+#: little-endian float64 values, :func:`app.core.result_schema.pack_matrix`): 3 MB instead
+#: of 8 MB of text for 200 anchors, written in milliseconds instead of half a second.
+PACK_ABOVE = 150 * 150
 
 
 def _clean(v):
@@ -92,6 +99,10 @@ def result_to_dict(res: TopologyResult) -> dict:
         "anchor_covariance": res.anchor_cov_m2,
         "options": res.options,
     }
+    packed = res.anchor_cov_m2.size > PACK_ABOVE and np.isfinite(res.anchor_cov_m2).all()
+    if packed:
+        doc["version"] = PACKED_VERSION
+        doc["anchor_covariance"] = pack_matrix(res.anchor_cov_m2)
     return _clean(doc)
 
 
@@ -197,7 +208,9 @@ def result_from_dict(doc: dict, source: str = "<result>") -> TopologyResult:
     if set(a_ids) != set(anchors):
         raise InputError(f"{source}: 'anchor_ids' does not match the anchors in 'devices'")
     na = len(a_ids)
-    if doc.get("anchor_covariance") is not None:
+    if isinstance(doc.get("anchor_covariance"), dict):
+        a_cov = unpack_matrix(doc["anchor_covariance"], 3 * na, f"{source}: anchor_covariance")
+    elif doc.get("anchor_covariance") is not None:
         a_cov = _matrix(doc["anchor_covariance"], (3 * na, 3 * na), f"{source}: anchor_covariance")
     else:
         # only per-device blocks known: cross-covariances taken as zero

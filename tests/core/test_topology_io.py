@@ -75,3 +75,69 @@ def test_json_text_round_trip(result):
     assert np.allclose(back.positions_m, result.positions_m, atol=1e-12)
     with pytest.raises(InputError, match="not valid JSON"):
         result_from_json("{", source="x.json")
+
+
+def test_a_big_anchor_covariance_is_packed_exactly_and_read_back(result, tmp_path, monkeypatch):
+    """Above PACK_ABOVE entries the joint anchor covariance is base64 float64 (version 2):
+    the same values bit for bit, through the file and the schema check."""
+    from app.core import topology_io
+
+    small = result_to_dict(result)
+    assert small["version"] == 1 and isinstance(small["anchor_covariance"], list)
+    monkeypatch.setattr(topology_io, "PACK_ABOVE", 0)
+    doc = result_to_dict(result)
+    packed = doc["anchor_covariance"]
+    n = result.anchor_cov_m2.shape[0]
+    assert doc["version"] == 2 and packed["encoding"] == "float64-le-base64"
+    assert packed["shape"] == [n, n]
+    path = tmp_path / "big.json"
+    write_result(path, result)
+    back = read_result(path)
+    assert np.array_equal(back.anchor_cov_m2, result.anchor_cov_m2)
+    assert np.array_equal(back.positions_m, result.positions_m)
+
+
+def _packed_doc(result, monkeypatch):
+    from app.core import topology_io
+
+    monkeypatch.setattr(topology_io, "PACK_ABOVE", 0)
+    return result_to_dict(result)
+
+
+@pytest.mark.parametrize("change, msg", [
+    (lambda p, n: p.update(encoding="float32"), "encoding"),
+    (lambda p, n: p.update(shape=[n, n + 1]), "shape"),
+    (lambda p, n: p.update(data=p["data"][:-4]), "base64 text of"),
+    (lambda p, n: p.update(data="!" * len(p["data"])), "not base64"),
+])
+def test_a_damaged_packed_covariance_is_a_named_error(result, monkeypatch, change, msg):
+    doc = _packed_doc(result, monkeypatch)
+    change(doc["anchor_covariance"], result.anchor_cov_m2.shape[0])
+    with pytest.raises(InputError, match=f"r.json: anchor_covariance.*{msg}"):
+        result_from_dict(doc, "r.json")
+
+
+@pytest.mark.parametrize("edit, msg", [("asym", "not symmetric"), ("nan", "not a finite"),
+                                       ("indefinite", "positive semi-definite")])
+def test_a_packed_covariance_gets_the_same_checks_as_lists(result, monkeypatch, edit, msg):
+    from app.core.result_schema import pack_matrix
+
+    doc = _packed_doc(result, monkeypatch)
+    c = result.anchor_cov_m2.copy()
+    n = c.shape[0]
+    if edit == "asym":
+        c[0, n - 1] += 1.0
+    elif edit == "nan":
+        c[1, 1] = np.nan
+    else:
+        c[0, 3] = c[3, 0] = 10.0
+    doc["anchor_covariance"] = pack_matrix(c)
+    with pytest.raises(InputError, match=f"anchor_covariance.*{msg}"):
+        result_from_dict(doc, "r.json")
+
+
+def test_a_version_newer_than_packed_is_refused(result):
+    doc = result_to_dict(result)
+    doc["version"] = 3
+    with pytest.raises(InputError, match="newer than this uwbc reads"):
+        result_from_dict(doc, "r.json")
