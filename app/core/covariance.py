@@ -179,20 +179,19 @@ def _schur(neq: NormalEquations, damping: float) -> tuple[np.ndarray, np.ndarray
 def _schur_compute(neq: NormalEquations, damping: float) -> tuple[np.ndarray, np.ndarray, tuple]:
     lin = neq.lin
     n_ee = neq.n_ee
-    n_kk = neq.n_kk
+    s = neq.n_kk.copy()                  # S, formed in place (its own copy)
     if damping:
         d_e = np.einsum("tii->ti", n_ee)
         floor_e = 1e-9 * max(float(d_e.mean()) if d_e.size else 1.0, 1e-12)
         n_ee = n_ee + damping * np.einsum("ti,ij->tij", np.maximum(d_e, floor_e), np.eye(3))
-        d_k = np.diag(n_kk)
+        d_k = np.diag(s)
         floor_k = 1e-9 * max(float(d_k.mean()) if d_k.size else 1.0, 1e-12)
-        n_kk = n_kk + damping * np.diag(np.maximum(d_k, floor_k))
+        s[np.diag_indices_from(s)] += damping * np.maximum(d_k, floor_k)
     m = _block_inverse(n_ee)
     dk = lin.dk
     ne, big_l, q = lin.ek_ki.shape
     if dk == 0:
-        return m, n_kk, (np.zeros((0, 0)), False)
-    s = n_kk.copy()
+        return m, s, (np.zeros((0, 0)), False)
     if ne and ne * (big_l * q) ** 2 > _SPARSE_ABOVE:
         s -= schur_term(lin, neq.link_w, m)
     elif ne:
@@ -209,10 +208,11 @@ def _schur_compute(neq: NormalEquations, damping: float) -> tuple[np.ndarray, np
             acc += np.bincount(idx.ravel(), vals.ravel(), minlength=(dk + 1) ** 2)
         s -= acc.reshape(dk + 1, dk + 1)[:dk, :dk]
     try:
-        factor = scipy.linalg.cho_factor((s + s.T) / 2, lower=False, check_finite=False)
+        # the upper triangle only is read (S is symmetric up to rounding): no symmetrised copy
+        factor = scipy.linalg.cho_factor(s, lower=False, check_finite=False)
     except np.linalg.LinAlgError:
         raise CalibrationError(_UNDETERMINED) from None
-    if not np.all(np.isfinite(factor[0])) or np.any(np.diag(factor[0]) <= 0):
+    if not np.all(np.isfinite(np.diag(factor[0]))) or np.any(np.diag(factor[0]) <= 0):
         raise CalibrationError(_UNDETERMINED)
     return m, s, factor
 
@@ -283,6 +283,15 @@ def _gather_g(cov_pad: np.ndarray, ki: np.ndarray, kv: np.ndarray) -> np.ndarray
     return out
 
 
+def _factor_inverse(upper: np.ndarray) -> np.ndarray:
+    """S^-1 from the upper Cholesky factor of S (LAPACK potri: a third of the work of
+    solving for an identity), symmetric."""
+    inv, info = scipy.linalg.lapack.dpotri(upper, lower=0)
+    if info != 0:
+        raise CalibrationError(_UNDETERMINED)
+    return np.triu(inv) + np.triu(inv, 1).T
+
+
 def covariance(neq: NormalEquations, damping: float = 0.0) -> Covariance:
     """Laplace covariance pieces and leverages at the estimate of ``neq``; ``damping`` other
     than 0 reuses the (nearly undamped) factorisation of a last Levenberg-Marquardt step."""
@@ -302,8 +311,7 @@ def covariance(neq: NormalEquations, damping: float = 0.0) -> Covariance:
         return Covariance(cov_kk=full[:dk, :dk], cov_e=cov_e, leverage=lev)
     m, _, factor = _schur(neq, damping)
     dk = lin.dk
-    cov_kk = scipy.linalg.cho_solve(factor, np.eye(dk), check_finite=False) if dk else np.zeros((0, 0))
-    cov_kk = (cov_kk + cov_kk.T) / 2
+    cov_kk = _factor_inverse(factor[0]) if dk else np.zeros((0, 0))
     pad = np.zeros((dk + 1, dk + 1))
     pad[:dk, :dk] = cov_kk
     n_obs = lin.s.size
