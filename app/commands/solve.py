@@ -79,6 +79,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "delays; a tag stop T1@3 belongs to device T1) with the positions; "
                    "reported with their std, and the devices whose offset is not "
                    "identifiable one by one are named. Excludes --range-offset")
+    p.add_argument("--store-offsets", action="store_true",
+                   help="with --device-offsets: keep each identifiable device's offset o in "
+                   "the calibration database as its hardware delay X = 2 o / c [ns] with the "
+                   "std, method 'topology' (devices found by their id; a measured delay in "
+                   "force stays in force, the estimate goes to the history)")
+    p.add_argument("--db", metavar="PATH", help="calibration database of --store-offsets "
+                   "(default: $UWBC_DB, else the user's data folder)")
     p.add_argument("--tag-height", type=tag_height, metavar="M[:STD]",
                    help="every tag stop stood at height M in the survey frame (a tripod), "
                    f"std STD (default {TAG_HEIGHT_STD_M} m): soft height rows for the stops "
@@ -108,6 +115,11 @@ def run(args: argparse.Namespace) -> int:
     if args.device_offsets and args.range_offset:
         raise InputError("--device-offsets and --range-offset exclude each other (the device "
                          "offsets include the common one)")
+    if args.store_offsets and not args.device_offsets:
+        raise InputError("--store-offsets stores the offsets of --device-offsets: give both")
+    if args.db and not args.store_offsets:
+        raise InputError("--db is the database of --store-offsets: give --store-offsets too")
+    db_path = _db_path(args) if args.store_offsets else None
     data = read_ranges(args.ranges, tags=args.tags)
     survey = None
     if args.survey:
@@ -117,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         if check.problems:
             raise InputError(f"{args.survey}: {check.problems[0].text()}")
         survey = read_survey(args.survey)
-    check_output(args.output, [args.ranges, args.survey], "result JSON")
+    check_output(args.output, [args.ranges, args.survey, db_path], "result JSON")
     th = args.tag_height
     opts = SolveOptions(sigma_uwb_m=args.sigma_uwb, sigma_ga_m=args.sigma_ga,
                         range_offset=args.range_offset, reject_sigma=args.reject_sigma,
@@ -131,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
         doc["acceptance"] = verdict.to_dict()
     write_json(args.output, doc, inputs=[args.ranges, args.survey])
     _print_summary(res, args.output)
+    if db_path is not None and res.device_offsets is not None:
+        _store_offsets(db_path, res.device_offsets)
     if verdict is not None:
         for note in verdict.notes:
             print(f"acceptance: {note}")
@@ -146,6 +160,31 @@ def run(args: argparse.Namespace) -> int:
                                f"--max-sigma3 {args.max_sigma3:g} m (result written to "
                                f"{args.output})")
     return 0
+
+
+def _db_path(args):
+    from pathlib import Path
+
+    from app.store import default_db_path
+
+    return Path(args.db) if args.db else default_db_path()
+
+
+def _store_offsets(db_path, est) -> None:
+    """The identifiable device offsets into the calibration database (method "topology"),
+    one line per device."""
+    from app.store import CalibrationStore
+    from app.workflow.topology_delays import store_offsets
+
+    store = CalibrationStore(db_path)
+    try:
+        lines = store_offsets(store, est)
+    finally:
+        store.close()
+    stored = sum(1 for line in lines if line.status != "not stored")
+    for line in lines:
+        print(f"offsets: {line.text}")
+    print(f"offsets: {stored} of {len(est.offsets)} device(s) stored in {db_path}")
 
 
 def _acceptance(data, survey, opts, res):

@@ -26,6 +26,7 @@ from typing import Callable
 import numpy as np
 
 from app.core import links, topology_heights
+from app.core.constants import SPEED_OF_LIGHT_AIR_M_S
 from app.core.ranging_data import RangeData, Survey, canonical, pair_table
 from app.errors import InputError
 
@@ -226,6 +227,32 @@ def corrected(data: RangeData, est: OffsetEstimate) -> RangeData:
     by = {o.device_id: o.offset_m for o in est.offsets}
     per = np.array([by.get(device_of(d), 0.0) for d in data.device_ids])
     return replace(data, range_m=data.range_m - per[data.from_index] - per[data.to_index])
+
+
+@dataclass(frozen=True)
+class DelayEstimate:
+    """A device's hardware delay X = X_T + X_R [ns] (paper eq. 9-11) from its range offset."""
+
+    device_id: str
+    delay_ns: float
+    std_ns: float
+
+
+def offset_to_delay_ns(offset_m: float, speed_m_s: float = SPEED_OF_LIGHT_AIR_M_S) -> float:
+    """The hardware delay [ns] of a device whose every range is ``offset_m`` long: a delay
+    X lengthens a range by c X / 2 (eq. 11, half the pair's delays), so X = 2 o / c.
+    The same scale converts a std."""
+    return 2.0 * offset_m / speed_m_s * 1e9
+
+
+def delay_estimates(est: OffsetEstimate, speed_m_s: float = SPEED_OF_LIGHT_AIR_M_S
+                    ) -> tuple[DelayEstimate, ...]:
+    """The hardware delays of the devices whose offset is identifiable one by one (the
+    others lean on the spread prior and are left out), with their std."""
+    return tuple(DelayEstimate(o.device_id, offset_to_delay_ns(o.offset_m, speed_m_s),
+                               offset_to_delay_ns(o.std_m, speed_m_s))
+                 for o in est.offsets if o.identifiable and np.isfinite(o.offset_m)
+                 and np.isfinite(o.std_m))
 
 
 def notes(est: OffsetEstimate) -> list[str]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import sqlite3
 import uuid
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 from app.core.defaults import band_of
@@ -32,6 +32,27 @@ CLOCK_COLS = ("c.uid, d.eui64, c.kind, c.clock_ppm, c.std_ppm, c.reference, c.te
 MAX_DELAY_NS = 1000.0      # 300 m of range
 MAX_CLOCK_PPM = 100.0      # crystals are specified to +-20 ppm
 MAX_A4_M = 10.0
+
+#: Method of a hardware delay estimated with the positions from the ranges of a site
+#: (``uwbc solve --device-offsets --store-offsets``): it ranks below a measured delay (any
+#: other method, e.g. ``hw-delay`` pairs at laser distances), which it never displaces.
+TOPOLOGY_METHOD = "topology"
+
+
+def method_rank(method: str | None) -> int:
+    """Rank of a hardware-delay method: 0 for a topology estimate, 1 for a measurement."""
+    return 0 if method == TOPOLOGY_METHOD else 1
+
+
+@dataclass(frozen=True)
+class StoredDelay:
+    """Outcome of :meth:`CalibrationsMixin.record_topology_delay`: the record, whether it
+    is in force now, and the record kept in force instead (a measured one, or a newer
+    topology estimate), else None."""
+
+    record: HwDelayRecord
+    in_force: bool
+    kept: HwDelayRecord | None = None
 
 
 def _short(value: Any) -> str:
@@ -66,17 +87,48 @@ class CalibrationsMixin:
                         std_ns: float | None = None, method: str | None = "hw-delay",
                         site: str | None = None, session: int | str | None = None,
                         measured_at: Any = None) -> HwDelayRecord:
-        """Store a hardware delay X = X_T + X_R [ns] (paper eq. 9-11) with its std [ns]."""
+        """Store a hardware delay X = X_T + X_R [ns] (paper eq. 9-11) with its std [ns]. A
+        record of a lower :func:`method_rank` than the one in force (a topology estimate over
+        a measurement) goes to the history only."""
+        rec = self._hw_record(eui64, uwb_config, delay_ns, std_ns, method, site, measured_at)
+        return self._record_hw(rec, session).record
+
+    @guarded
+    def record_topology_delay(self, eui64: str, uwb_config: ConfigLike, delay_ns: float,
+                              std_ns: float | None, site: str | None = None,
+                              session: int | str | None = None,
+                              measured_at: Any = None) -> StoredDelay:
+        """Store a hardware delay X [ns] estimated from a site's ranges with the positions
+        (method :data:`TOPOLOGY_METHOD`). It goes in force only over nothing or another
+        topology estimate (when newest); a measured delay in force stays in force (the
+        estimate is history then, and ``kept`` names the measured record)."""
+        return self._record_hw(self._hw_record(eui64, uwb_config, delay_ns, std_ns,
+                                               TOPOLOGY_METHOD, site, measured_at), session)
+
+    def _hw_record(self, eui64, uwb_config, delay_ns, std_ns, method, site,
+                   measured_at) -> HwDelayRecord:
         eui, cfg = normalize_eui64(eui64), UwbConfig.coerce(uwb_config).key
-        rec = HwDelayRecord(
+        return HwDelayRecord(
             uid=uuid.uuid4().hex, eui64=eui, uwb_config=cfg,
             delay_ns=finite(delay_ns, f"device {eui}: delay_ns", low=-MAX_DELAY_NS, high=MAX_DELAY_NS),
             std_ns=finite(std_ns, f"device {eui}: std_ns", low=0, high=MAX_DELAY_NS, optional=True),
             method=_text(method), measured_at=iso_time(measured_at), site=_text(site))
+
+    def _record_hw(self, rec: HwDelayRecord, session: int | str | None) -> StoredDelay:
+        """Insert a hardware-delay record; in force when newest, unless the record in force
+        has a higher :func:`method_rank` (then history only)."""
         with self._tx() as conn:
             rec = _with_session(rec, self._session_uid(conn, session))
-            self._insert_hw(conn, rec, origin=None, make_current="if-newest")
-        return rec
+            current = _one(conn, HwDelayRecord, f"SELECT {HW_COLS} FROM hw_delays h JOIN devices "
+                           "d ON d.id = h.device_id WHERE d.eui64 = ? AND h.uwb_config = ? AND "
+                           "h.is_current", (rec.eui64, rec.uwb_config))
+            outranked = current is not None and method_rank(current.method) > method_rank(rec.method)
+            self._insert_hw(conn, rec, origin=None,
+                            make_current="never" if outranked else "if-newest")
+            row = conn.execute("SELECT is_current FROM hw_delays WHERE uid = ?",
+                               (rec.uid,)).fetchone()
+        in_force = bool(row and row[0])
+        return StoredDelay(rec, in_force, None if in_force else current)
 
     @guarded
     def record_bias(self, eui64: str, uwb_config: ConfigLike, a4: float,

@@ -25,6 +25,7 @@ from app.core.textfiles import read_json
 from app.errors import InputError
 from app.store.base import guarded
 from app.store.calibrations import (BIAS_COLS, CLOCK_COLS, HW_COLS, MAX_A4_M, MAX_CLOCK_PPM,
+                                    TOPOLOGY_METHOD, method_rank,
                                     MAX_DELAY_NS, finite)
 from app.store.values import (BiasRecord, ClockOffsetRecord, Conflict, Device, HwDelayRecord,
                               ImportReport, ROLES, UwbConfig, iso_time, normalize_eui64,
@@ -58,7 +59,12 @@ def _describe(quantity: str, rec: Any) -> str:
 
 
 def _better(local: Any, imported: Any) -> tuple[str, str]:
-    """Which record stays in force, and why: smaller uncertainty, then newer, else local."""
+    """Which record stays in force, and why: a measured hardware delay over a topology
+    estimate, then smaller uncertainty, then newer, else local."""
+    if isinstance(local, HwDelayRecord) and method_rank(local.method) != method_rank(imported.method):
+        if method_rank(imported.method) > method_rank(local.method):
+            return "imported", f"measured ({imported.method}) over a {TOPOLOGY_METHOD} estimate"
+        return "local", f"measured ({local.method}) over a {TOPOLOGY_METHOD} estimate"
     lu, iu = local.uncertainty, imported.uncertainty
     if iu < lu:
         return "imported", f"smaller uncertainty, {iu:.4g} < {lu:.4g}"
