@@ -102,3 +102,24 @@ def test_a_survey_in_cm_or_mm_is_named_from_the_magnitudes(factor, unit):
     assert u is not None and u.unit == unit
     np.testing.assert_allclose(u.converted_m, sc.survey.xyz_m, atol=1e-9)
     assert survey_units(sc.survey.xyz_m) is None
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_rigid_fit_recovers_a_known_motion_and_mirror(seed):
+    """Noise-free rows moved by a known rotation and translation (mirrored for odd seeds),
+    one row surveyed in z only: the fit puts every row on its surveyed coordinates."""
+    from app.core import acceptance as acc
+
+    rng = np.random.default_rng(seed)
+    rel = rng.uniform(-15, 15, (6, 3))
+    w = rng.normal(0, 1.0, 3)
+    rot = acc._rotation(w)
+    src = rel * np.array([1.0, 1.0, -1.0 if seed % 2 else 1.0])
+    sv = src @ rot.T + rng.uniform(-40, 40, 3)
+    sv[5, :2] = np.nan
+    fit = acc._fit(rel, sv, np.full((6, 3), 0.02), np.ones(6, dtype=bool))
+    ok = np.isfinite(sv)
+    assert np.abs(fit.placed_m[ok] - sv[ok]).max() < 1e-8
+    assert fit.cost < 1e-12
+    # a rotation matrix of the Rodrigues formula is orthonormal with determinant +1
+    assert np.allclose(rot @ rot.T, np.eye(3), atol=1e-12) and np.linalg.det(rot) > 0
