@@ -96,7 +96,7 @@ def _tile_plan(ki: np.ndarray, dk: int) -> _TilePlan:
         blocks.append((off, cols.size + 1, ng, (cols[:, None] * dk + cols).ravel()))
         off += (cols.size + 1) * 3 * ng
     plan = _TilePlan(key=weakref.ref(ki), c_index=c_index.ravel(), size=off, blocks=blocks)
-    for k in [k for k, p in _plans.items() if p.key() is None]:
+    for k in [k for k, p in list(_plans.items()) if p.key() is None]:
         _plans.pop(k, None)            # another thread may have purged it
     _plans[id(ki)] = plan
     return plan
