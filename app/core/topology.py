@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from app.core import geometry as geo
-from app.core import links, nls, outliers
+from app.core import links, nls, outliers, robust_cov
 from app.core import topology_heights as heights
 from app.core import topology_start as ts
 from app.core.initialise import relative_positions
@@ -187,6 +187,9 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
                                     prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2,
                                     heights.tag_normal_var(model, done, prep.is_tag))
     warnings += heights.ambiguity_notes(prep, done, amb)
+    widened = robust_cov.sandwich(model, done.lin, done.cov, done.active)
+    if widened is not None:
+        done.cov = widened
     result = assemble(prep, model, done, sigma, est, warnings, frame, survey is None, opts, delta)
     heights.widen(result, prep, done, amb)
     _progress(progress, 1.0, "done")

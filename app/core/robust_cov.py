@@ -1,0 +1,69 @@
+"""Honest covariance when the link model is not the whole truth: the sandwich form.
+
+The Laplace covariance N^-1 (N = J' W J, rows whitened) is right when every inlier link's
+error is zero-mean with the modelled sigma. On an NLOS-heavy site the inliers still hold
+links with a hidden excess (+0.1..0.3 m that the geometry cannot reveal) and the link-to-link
+errors are not one Gaussian: the devices such links bend are further off than N^-1 says.
+The sandwich (heteroscedasticity-consistent, HC2) covariance
+
+    C_s = N^-1 (J' D J) N^-1,   D = diag(s_i^2 / (1 - h_i))   (active range rows)
+
+replaces each link's modelled variance by its own squared residual, corrected for leverage
+(E[s_i^2] = 1 - h_i under the model, so C_s = N^-1 on average when the model holds). Survey
+rows keep their given sigma (D = 1). The covariance reported is the larger of the two:
+N^-1 plus the positive part of C_s - N^-1 (its negative part is the sandwich's own noise
+where the model is right; a result must never look better than the model says).
+
+The dense form costs p^2 n_obs for p unknowns: it is used up to :data:`MAX_UNKNOWNS`; larger
+sites keep the Laplace covariance (a documented limit).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from app.core import covariance as cov
+from app.core import nls
+
+log = logging.getLogger(__name__)
+
+#: Largest number of unknowns (K columns plus 3 per eliminated device) handled densely.
+MAX_UNKNOWNS = 1200
+#: Largest dense Jacobian (observations x unknowns, floats).
+MAX_JACOBIAN_FLOATS = 8_000_000
+#: Leverage cap in the HC2 correction (a row with h -> 1 fixes its own residual to 0).
+_MAX_LEVERAGE = 0.95
+
+
+def sandwich(model: nls.Model, lin: cov.Linearised, c: cov.Covariance,
+             active: np.ndarray) -> cov.Covariance | None:
+    """The covariance pieces of ``c`` widened by the sandwich (see module docstring), or
+    None when the problem is too large for the dense form. Leverages are kept."""
+    p = lin.dk + 3 * lin.ne
+    if p > MAX_UNKNOWNS or p * lin.s.size > MAX_JACOBIAN_FLOATS or p == 0:
+        return None
+    jac = cov._dense_jacobian(lin)                  # whitened, K columns then E blocks
+    act = np.asarray(active, dtype=bool)
+    npair = model.n_pairs
+    h = np.clip(c.leverage, 0.0, _MAX_LEVERAGE)
+    d = np.where(act, 1.0, 0.0)
+    rng = act.copy()
+    rng[npair:] = False
+    d[rng] = lin.s[rng] ** 2 / (1.0 - h[rng])
+    n = jac.T @ (jac * act[:, None])
+    try:
+        n_inv = np.linalg.inv(n)
+    except np.linalg.LinAlgError:
+        return None
+    n_inv = (n_inv + n_inv.T) / 2
+    infl = n_inv @ jac.T
+    c_s = (infl * d[None, :]) @ infl.T
+    diff = (c_s - n_inv + (c_s - n_inv).T) / 2
+    val, vec = np.linalg.eigh(diff)
+    full = n_inv + (vec * np.clip(val, 0.0, None)) @ vec.T
+    dk = lin.dk
+    e = full[dk:, dk:].reshape(lin.ne, 3, lin.ne, 3)
+    cov_e = np.einsum("tatb->tab", e) if lin.ne else np.zeros((0, 3, 3))
+    return cov.Covariance(cov_kk=full[:dk, :dk], cov_e=cov_e, leverage=c.leverage)
