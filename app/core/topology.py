@@ -73,7 +73,8 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
                    options: SolveOptions | None = None,
                    progress: Callable[[float, str], None] | None = None,
                    should_stop: Callable[[], bool] | None = None, *, _depth: int = 0,
-                   _carry: tuple = ((), ())) -> TopologyResult:
+                   _carry: tuple = ((), ()), _flat_tags: bool = False,
+                   _out: dict | None = None) -> TopologyResult:
     """Anchor and tag-stop positions with covariance from ranges and an optional survey.
 
     Parameters
@@ -125,6 +126,8 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
             # A flat survey aligns the start of either chirality equally well; the wrong
             # one puts the tag stops above the ceiling (or under the floor): its mirror.
             start = plane.reflect(start)
+        if _flat_tags:
+            start = ts.flatten_tags(start, prep)
     model = ts.make_model(prep, sigma, free, opts.range_offset)
     state = {"model": model, "sigma": sigma}
     _progress(progress, 0.2, "robust first pass")
@@ -180,6 +183,20 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
                           opts, should_stop)
             more, delta, _ = mirror_check(model, done, prep, opts.mirror_delta_chi2)
         warnings += more
+    if flat and opts.tags_below and not _flat_tags and ts.folded(done.fit.x, prep, plane):
+        # some tag stops ended above the surveyed anchors' plane, the others below: the site
+        # folded across it (a start whose tag heights NLOS ranges scattered, pinned to the
+        # tags-below bound); solve again from the start with the tags at one height
+        other = {}
+        again = solve_topology(data, survey, options, None, should_stop, _depth=_depth,
+                               _carry=_carry, _flat_tags=True, _out=other)
+        if _unfolds(model, prep, done, state["sigma"], other, plane, opts.mirror_delta_chi2):
+            log.info("the site folded across the survey's plane: the solve from tag stops at "
+                     "one height fits all ranges better")
+            if _out is not None:
+                _out.update(other)
+            return again
+        ts.set_sigma(model, prep, state["sigma"])
     sigma = state["sigma"]
     warnings += sigma_warnings(prep, done, model, sigma, est)
     warnings += rejection_warning(model, done, opts.sigma_uwb_m)
@@ -192,8 +209,27 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
         done.cov = widened
     result = assemble(prep, model, done, sigma, est, warnings, frame, survey is None, opts, delta)
     heights.widen(result, prep, done, amb)
+    if _out is not None:
+        _out.update(prep=prep, model=model, done=done, sigma=sigma)
     _progress(progress, 1.0, "done")
     return result
+
+
+def _unfolds(model, prep, done, b_m: float, other: dict, plane, margin: float) -> bool:
+    """Whether the solve in ``other`` (from tag stops at one height) is unfolded and fits
+    all ranges about as well as ``done`` or better: its NLOS-aware robust cost at a common
+    link sigma is not higher by ``margin`` (as for the mirror image: where the data fit
+    both alike, the plausible layout wins)."""
+    if "done" not in other or other["prep"].ids != prep.ids or other["prep"].n != prep.n:
+        return False
+    x1 = other["done"].fit.x
+    if ts.folded(x1, prep, plane):
+        return False
+    ts.set_sigma(model, prep, max(b_m, other["sigma"]))
+    c0 = heights.nlos_cost(model, done.fit.x, done.fit.offset_m)
+    c1 = heights.nlos_cost(model, x1, other["done"].fit.offset_m)
+    log.debug("fold check: robust cost %.1f (folded) -> %.1f", c0, c1)
+    return bool(c1 < c0 + margin)
 
 
 def _clean(model, prep, fit, sigma, est, state, guard, settings, opts, should_stop):

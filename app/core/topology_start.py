@@ -104,6 +104,31 @@ def plausible_side(x: np.ndarray, prep: Prepared) -> bool:
     return bool(tz - 2 * (tz - az) < FLOOR_M)       # the mirror would be under the floor
 
 
+#: Tag stops this far on both sides of the survey's plane make a folded site [m].
+FOLD_M = 0.3
+
+
+def folded(x: np.ndarray, prep: Prepared, plane) -> bool:
+    """Whether the tag stops of ``x`` lie on both sides of the (flat) survey's ``plane``,
+    some more than FOLD_M above it while most are below: with ceiling anchors that is a
+    site folded across the plane, not a real layout."""
+    if prep.is_tag.sum() < 3:
+        return False
+    h = plane.height(x[prep.is_tag])
+    side = np.sign(np.median(h))
+    if side == 0:
+        return False
+    return bool(np.any(side * h < -FOLD_M))
+
+
+def flatten_tags(x: np.ndarray, prep: Prepared) -> np.ndarray:
+    """A start with every tag stop at the median height of the tag stops of ``x``."""
+    out = x.copy()
+    if prep.is_tag.any():
+        out[prep.is_tag, 2] = float(np.median(x[prep.is_tag, 2]))
+    return out
+
+
 def sigma_hook(prep: Prepared, state: dict):
     """Re-estimate the link-to-link sigma b (app.core.links) from the active links.
 

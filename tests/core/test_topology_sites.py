@@ -132,3 +132,64 @@ def test_outlier_test_quantiles_are_the_chi2_and_normal_ones():
     act = np.ones(200, dtype=bool)
     assert outliers._bonferroni(act, 0.05) == pytest.approx(stats.norm.isf(0.05 / 400),
                                                             rel=1e-12)
+
+
+def test_folded_site_is_solved_again_from_tag_stops_at_one_height():
+    # seed 51: NLOS ranges scatter the start's tag heights by metres; the robust pass pinned
+    # them to the tags-below bound and the refits folded the east half of the site across the
+    # surveyed anchors' plane (tags 3 m above the truth, the whole site nearer its mirror)
+    from app.core import geometry as geo
+
+    sc = scenarios.industrial(51)
+    res = solve_topology(sc.ranges, sc.survey, SolveOptions(sigma_ga_m=sc.sigma_ga_m))
+    truth = np.array([sc.position(d) for d in res.ids])
+    full = [d for d, f in zip(sc.survey.ids, sc.survey.full_rows) if f]
+    plane = geo.fit_plane(np.array([sc.position(d) for d in full]))
+    assert (np.linalg.norm(res.positions_m - truth)
+            < np.linalg.norm(res.positions_m - plane.reflect(truth)))
+    tags = np.array([r == "tag" for r in res.roles])
+    # every tag stop below the surveyed anchors (truth: 1.5 m, the survey plane near 3.2 m)
+    assert np.all(plane.height(res.positions_m[tags]) < 0)
+
+
+def test_sandwich_covariance_covers_a_device_whose_links_are_biased():
+    """Monte Carlo against the true positions: A5's links carry a persistent +-0.25 m error
+    that the link sigma (0.05 m) does not know. The Laplace covariance then almost never
+    covers A5 in 3 sigma; the sandwich (never narrower than it) mostly does, and where the
+    model is right it stays near the Laplace coverage (97 % expected in 3-D)."""
+    from app.core import covariance as cov
+    from app.core import nls, robust_cov
+
+    rng = np.random.default_rng(4)
+    anchors = np.array([[0, 0, 3], [10, 0, 3], [10, 8, 3], [0, 8, 3], [5, 4, 2.5]], float)
+    nt, trials = 40, 20
+    p, q = (a.ravel() for a in np.meshgrid(np.arange(5), np.arange(5, 5 + nt), indexing="ij"))
+    sv_dev, sv_coord = np.repeat(np.arange(4), 3), np.tile(np.arange(3), 4)
+    inside = {("biased", "laplace"): 0, ("biased", "sandwich"): 0,
+              ("gaussian", "laplace"): 0, ("gaussian", "sandwich"): 0}
+    for _ in range(trials):
+        tags = np.column_stack([rng.uniform(1, 9, nt), rng.uniform(1, 7, nt),
+                                rng.uniform(0.8, 1.6, nt)])
+        x = np.vstack([anchors, tags])
+        d = np.linalg.norm(x[p] - x[q], axis=1)
+        for case, bias in (("biased", np.where(p == 4, 0.25 * rng.choice([-1, 1], p.size), 0)),
+                           ("gaussian", np.zeros(p.size))):
+            m = nls.Model(n=5 + nt, pair_p=p, pair_q=q,
+                          pair_r_m=d + bias + rng.normal(0, 0.05, p.size),
+                          pair_sigma_m=np.full(p.size, 0.05), sv_dev=sv_dev, sv_coord=sv_coord,
+                          sv_value_m=x[sv_dev, sv_coord], sv_sigma_m=np.full(12, 0.01),
+                          free=np.ones((5 + nt, 3), dtype=bool),
+                          eliminate=np.r_[np.zeros(5, bool), np.ones(nt, bool)])
+            fit = nls.solve(m, x)
+            lin = nls.linearise(m, fit.x, fit.offset_m)
+            act = np.ones(m.n_obs, dtype=bool)
+            c = cov.covariance(cov.build(lin, act.astype(float)))
+            s = robust_cov.sandwich(m, lin, c, act)
+            # never narrower than the Laplace covariance
+            assert np.linalg.eigvalsh(s.cov_kk - c.cov_kk).min() > -1e-12
+            e = fit.x[4] - x[4]
+            for name, cc in (("laplace", c), ("sandwich", s)):
+                inside[case, name] += int(e @ np.linalg.solve(cc.cov_kk[12:15, 12:15], e) <= 9)
+    assert inside["biased", "laplace"] <= 0.3 * trials
+    assert inside["biased", "sandwich"] >= 0.6 * trials
+    assert inside["gaussian", "sandwich"] >= 0.9 * trials
