@@ -4,15 +4,20 @@ The Laplace covariance N^-1 (N = J' W J, rows whitened) is right when every inli
 error is zero-mean with the modelled sigma. On an NLOS-heavy site the inliers still hold
 links with a hidden excess (+0.1..0.3 m that the geometry cannot reveal) and the link-to-link
 errors are not one Gaussian: the devices such links bend are further off than N^-1 says.
-The sandwich (heteroscedasticity-consistent, HC2) covariance
+The sandwich (heteroscedasticity-consistent, HC3) covariance
 
-    C_s = N^-1 (J' D J) N^-1,   D = diag(s_i^2 / (1 - h_i))   (active range rows)
+    C_s = N^-1 (J' D J) N^-1,   D = diag(s_i^2 / (1 - h_i)^2)   (active range rows)
 
 replaces each link's modelled variance by its own squared residual, corrected for leverage
-(E[s_i^2] = 1 - h_i under the model, so C_s = N^-1 on average when the model holds). Survey
-rows keep their given sigma (D = 1). The covariance reported is the larger of the two:
-N^-1 plus the positive part of C_s - N^-1 (its negative part is the sandwich's own noise
-where the model is right; a result must never look better than the model says).
+as the jackknife does (HC3, the small-sample choice: a tag stop has a dozen links for its 3
+coordinates, so a link's own residual hides much of its error). Survey rows keep their
+given sigma (D = 1). The covariance reported is the larger of the two: N^-1 plus the
+positive part of C_s - N^-1 (its negative part is the sandwich's own noise where the model
+is right; a result must never look better than the model says).
+
+It is applied where the link sigma is estimated (app.core.topology): that is where the
+link model is itself a fit to residuals and per-link persistent errors show. A given sigma
+with one row per link is the user's statement of the noise and keeps its Laplace covariance.
 
 The dense form costs p^2 n_obs for p unknowns: it is used up to :data:`MAX_UNKNOWNS`; larger
 sites keep the Laplace covariance (a documented limit).
@@ -51,7 +56,7 @@ def sandwich(model: nls.Model, lin: cov.Linearised, c: cov.Covariance,
     d = np.where(act, 1.0, 0.0)
     rng = act.copy()
     rng[npair:] = False
-    d[rng] = lin.s[rng] ** 2 / (1.0 - h[rng])
+    d[rng] = (lin.s[rng] / (1.0 - h[rng])) ** 2
     n = jac.T @ (jac * act[:, None])
     try:
         n_inv = np.linalg.inv(n)

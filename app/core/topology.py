@@ -204,7 +204,7 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
                                     prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2,
                                     heights.tag_normal_var(model, done, prep.is_tag))
     warnings += heights.ambiguity_notes(prep, done, amb)
-    widened = robust_cov.sandwich(model, done.lin, done.cov, done.active)
+    widened = robust_cov.sandwich(model, done.lin, done.cov, done.active) if est else None
     if widened is not None:
         done.cov = widened
     result = assemble(prep, model, done, sigma, est, warnings, frame, survey is None, opts, delta)
