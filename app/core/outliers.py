@@ -133,7 +133,9 @@ def unverifiable_stops(model: nls.Model, x: np.ndarray, b: float, guard: Guard,
 class Cleaned:
     """Outcome of :func:`clean`: the final least-squares fit on the ``active`` observations,
     its linearisation and covariance, normalised residuals (n_obs,), observations that
-    exceeded the threshold but could not be rejected (``blocked``), and the rounds run."""
+    exceeded the threshold but could not be rejected (``blocked``), and the rounds run.
+    ``weight``: IRLS weights when the final fit is a robust (M-) estimate (its ``cov`` is
+    then the inverse of the weighted normal equations), else None (least squares)."""
 
     fit: nls.Fit
     active: np.ndarray
@@ -142,6 +144,7 @@ class Cleaned:
     w: np.ndarray
     blocked: np.ndarray
     rounds: int
+    weight: np.ndarray | None = None
 
 
 def _global_test_passes(lin: cov.Linearised, c: cov.Covariance, active: np.ndarray,

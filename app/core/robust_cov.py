@@ -43,21 +43,28 @@ _MAX_LEVERAGE = 0.95
 
 
 def sandwich(model: nls.Model, lin: cov.Linearised, c: cov.Covariance,
-             active: np.ndarray) -> cov.Covariance | None:
+             active: np.ndarray, weight: np.ndarray | None = None) -> cov.Covariance | None:
     """The covariance pieces of ``c`` widened by the sandwich (see module docstring), or
-    None when the problem is too large for the dense form. Leverages are kept."""
+    None when the problem is too large for the dense form. Leverages are kept.
+
+    ``weight`` (n_obs,): the IRLS weights of a robust (M-) estimate, whose ``c`` is then
+    the inverse of the weighted normal equations N_w = J' W J; the sandwich is
+    N_w^-1 J' diag((w s / (1 - w h))^2) J N_w^-1 (a down-weighted link counts by its
+    bounded influence, not by its whole residual)."""
     p = lin.dk + 3 * lin.ne
     if p > MAX_UNKNOWNS or p * lin.s.size > MAX_JACOBIAN_FLOATS or p == 0:
         return None
     jac = cov._dense_jacobian(lin)                  # whitened, K columns then E blocks
     act = np.asarray(active, dtype=bool)
     npair = model.n_pairs
-    h = np.clip(c.leverage, 0.0, _MAX_LEVERAGE)
-    d = np.where(act, 1.0, 0.0)
+    w = np.ones(lin.s.size) if weight is None else np.asarray(weight, dtype=float)
+    w = np.where(act, w, 0.0)
+    h = np.clip(w * c.leverage, 0.0, _MAX_LEVERAGE)
+    d = w.copy()
     rng = act.copy()
     rng[npair:] = False
-    d[rng] = (lin.s[rng] / (1.0 - h[rng])) ** 2
-    n = jac.T @ (jac * act[:, None])
+    d[rng] = (w[rng] * lin.s[rng] / (1.0 - h[rng])) ** 2
+    n = jac.T @ (jac * w[:, None])
     try:
         n_inv = np.linalg.inv(n)
     except np.linalg.LinAlgError:
