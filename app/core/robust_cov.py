@@ -1,4 +1,8 @@
-"""Honest covariance when the link model is not the whole truth: the sandwich form.
+"""The final fit and an honest covariance when the link model is not the whole truth.
+
+:func:`downweight_long`: on NLOS-heavy sites the inliers are refitted with a one-sided
+redescending loss (the small hidden excesses no test can single out). :func:`sandwich`: the
+covariance.
 
 The Laplace covariance N^-1 (N = J' W J, rows whitened) is right when every inlier link's
 error is zero-mean with the modelled sigma. On an NLOS-heavy site the inliers still hold
@@ -19,8 +23,9 @@ It is applied where the link sigma is estimated (app.core.topology): that is whe
 link model is itself a fit to residuals and per-link persistent errors show. A given sigma
 with one row per link is the user's statement of the noise and keeps its Laplace covariance.
 
-The dense form costs p^2 n_obs for p unknowns: it is used up to :data:`MAX_UNKNOWNS`; larger
-sites keep the Laplace covariance (a documented limit).
+The products use the sparse Jacobian; the inverse and the positive part are dense (p^3 for
+p unknowns): used up to :data:`MAX_UNKNOWNS`; larger sites keep the Laplace covariance (a
+documented limit).
 """
 
 from __future__ import annotations
@@ -28,15 +33,16 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+import scipy.sparse as sp
 
 from app.core import covariance as cov
-from app.core import nls
+from app.core import nls, outliers
 
 log = logging.getLogger(__name__)
 
 #: Largest number of unknowns (K columns plus 3 per eliminated device) handled densely.
-MAX_UNKNOWNS = 1200
-#: Largest dense Jacobian (observations x unknowns, floats).
+MAX_UNKNOWNS = 600
+#: Largest dense Jacobian (observations x unknowns, floats) built on the way.
 MAX_JACOBIAN_FLOATS = 8_000_000
 #: Leverage cap in the HC2 correction (a row with h -> 1 fixes its own residual to 0).
 _MAX_LEVERAGE = 0.95
@@ -64,14 +70,15 @@ def sandwich(model: nls.Model, lin: cov.Linearised, c: cov.Covariance,
     rng = act.copy()
     rng[npair:] = False
     d[rng] = (w[rng] * lin.s[rng] / (1.0 - h[rng])) ** 2
-    n = jac.T @ (jac * w[:, None])
+    sj = sp.csr_matrix(jac)
+    n = (sj.T @ sp.diags(w) @ sj).toarray()
+    meat = (sj.T @ sp.diags(d) @ sj).toarray()
     try:
         n_inv = np.linalg.inv(n)
     except np.linalg.LinAlgError:
         return None
     n_inv = (n_inv + n_inv.T) / 2
-    infl = n_inv @ jac.T
-    c_s = (infl * d[None, :]) @ infl.T
+    c_s = n_inv @ meat @ n_inv
     diff = (c_s - n_inv + (c_s - n_inv).T) / 2
     val, vec = np.linalg.eigh(diff)
     full = n_inv + (vec * np.clip(val, 0.0, None)) @ vec.T
@@ -79,3 +86,45 @@ def sandwich(model: nls.Model, lin: cov.Linearised, c: cov.Covariance,
     e = full[dk:, dk:].reshape(lin.ne, 3, lin.ne, 3)
     cov_e = np.einsum("tatb->tab", e) if lin.ne else np.zeros((0, 3, 3))
     return cov.Covariance(cov_kk=full[:dk, :dk], cov_e=cov_e, leverage=c.leverage)
+
+
+#: Cauchy scale (in link sigmas) of the final pass over the long residuals of the inliers.
+LONG_CAUCHY_SCALE = 0.75
+#: Share of the links rejected as too long above which a site counts as NLOS-heavy.
+NLOS_HEAVY_SHARE = 0.1
+
+
+def downweight_long(model: nls.Model, done: outliers.Cleaned,
+                    should_stop=None) -> outliers.Cleaned:
+    """On an NLOS-heavy site (at least NLOS_HEAVY_SHARE of the links rejected as too long) the
+    inliers still hold links with small excesses that no test can single out (+0.1..0.3 m,
+    within a few link sigmas); they pull the devices by their excess. Refit the inliers with
+    a one-sided Cauchy loss of scale LONG_CAUCHY_SCALE link sigmas on the long residuals (a
+    redescending loss lets such links go; short ones stay quadratic). Other sites keep the
+    least-squares fit."""
+    npair = model.n_pairs
+    use = done.active[:npair]
+    if use.sum() < 3:
+        return done
+    long_out = (~use) & (done.lin.s[:npair] > 0)
+    if long_out.sum() < NLOS_HEAVY_SHARE * npair:
+        return done
+    fit = nls.solve(model, done.fit.x, done.fit.offset_m, active=done.active, loss="cauchy",
+                    f_scale=LONG_CAUCHY_SCALE, nlos=True, should_stop=should_stop)
+    lin = nls.linearise(model, fit.x, fit.offset_m)
+    act = done.active
+    weight = long_weights(lin.s, npair) * act
+    c = cov.covariance(cov.build(lin, weight))
+    w = outliers.normalised(lin.s, c.leverage, act)
+    return outliers.Cleaned(fit=fit, active=act, lin=lin, cov=c, w=w, blocked=done.blocked,
+                            rounds=done.rounds, weight=weight)
+
+
+def long_weights(s: np.ndarray, npair: int) -> np.ndarray:
+    """IRLS weights of the one-sided Cauchy loss of :func:`downweight_long` (whitened
+    residuals ``s``; survey rows and short ranges 1)."""
+    w = np.ones(s.size)
+    long_ = np.zeros(s.size, dtype=bool)
+    long_[:npair] = s[:npair] > 0
+    w[long_] = 1.0 / (1.0 + (s[long_] / LONG_CAUCHY_SCALE) ** 2)
+    return w

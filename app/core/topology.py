@@ -15,7 +15,6 @@ from typing import Callable
 
 import numpy as np
 
-from app.core import covariance as cov
 from app.core import geometry as geo
 from app.core import links, nls, outliers, robust_cov
 from app.core import topology_heights as heights
@@ -199,7 +198,7 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
             return again
         ts.set_sigma(model, prep, state["sigma"])
     if est:
-        done = _downweight_long(model, prep, done, should_stop)
+        done = robust_cov.downweight_long(model, done, should_stop)
     sigma = state["sigma"]
     warnings += sigma_warnings(prep, done, model, sigma, est)
     warnings += rejection_warning(model, done, opts.sigma_uwb_m)
@@ -217,47 +216,6 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
         _out.update(prep=prep, model=model, done=done, sigma=sigma)
     _progress(progress, 1.0, "done")
     return result
-
-
-#: Cauchy scale (in link sigmas) of the final pass over the long residuals of the inliers.
-LONG_CAUCHY_SCALE = 0.75
-#: Share of the links rejected as too long above which a site counts as NLOS-heavy.
-NLOS_HEAVY_SHARE = 0.1
-
-
-def _downweight_long(model, prep, done, should_stop):
-    """On an NLOS-heavy site (at least NLOS_HEAVY_SHARE of the links rejected as too long) the
-    inliers still hold links with small excesses that no test can single out (+0.1..0.3 m,
-    within a few link sigmas); they pull the devices by their excess. Refit the inliers with
-    a one-sided Cauchy loss of scale LONG_CAUCHY_SCALE link sigmas on the long residuals (a
-    redescending loss lets such links go; short ones stay quadratic). Other sites keep the
-    least-squares fit."""
-    npair = model.n_pairs
-    use = done.active[:npair]
-    if use.sum() < 3:
-        return done
-    long_out = (~use) & (done.lin.s[:npair] > 0)
-    if long_out.sum() < NLOS_HEAVY_SHARE * npair:
-        return done
-    fit = nls.solve(model, done.fit.x, done.fit.offset_m, active=done.active, loss="cauchy",
-                    f_scale=LONG_CAUCHY_SCALE, nlos=True, should_stop=should_stop)
-    lin = nls.linearise(model, fit.x, fit.offset_m)
-    act = done.active
-    weight = long_weights(lin.s, npair) * act
-    c = cov.covariance(cov.build(lin, weight))
-    w = outliers.normalised(lin.s, c.leverage, act)
-    return outliers.Cleaned(fit=fit, active=act, lin=lin, cov=c, w=w, blocked=done.blocked,
-                            rounds=done.rounds, weight=weight)
-
-
-def long_weights(s: np.ndarray, npair: int) -> np.ndarray:
-    """IRLS weights of the one-sided Cauchy loss of :func:`_downweight_long` (whitened
-    residuals ``s``; survey rows and short ranges 1)."""
-    w = np.ones(s.size)
-    long_ = np.zeros(s.size, dtype=bool)
-    long_[:npair] = s[:npair] > 0
-    w[long_] = 1.0 / (1.0 + (s[long_] / LONG_CAUCHY_SCALE) ** 2)
-    return w
 
 
 def _unfolds(model, prep, done, b_m: float, other: dict, plane, margin: float) -> bool:

@@ -11,8 +11,9 @@ Numbers over the free anchors of all seeds:
 * reference: one median per link, ordinary least squares, no outlier test (issue 9's plain
   reference), from the same start.
 Rows: default settings; ``--tag-height 1.5:0.02``.
-The 1.3 x, 90 % and no-mirror targets of issue 9 are not reached yet: they print OPEN and do
-not fail ``make bench``; two regression guards (2.5 x, 70 %) do.
+The 1.3 x target of issue 9 is not reached yet: it prints OPEN and does not fail
+``make bench``; the 90 % coverage and no-mirror targets are met and gate, with a regression
+guard on the ratio (1.8 x).
 """
 
 from __future__ import annotations
@@ -142,15 +143,13 @@ def main() -> int:
           d["rmse_xy_m"] <= 1.3 * d["rmse_xy_good_m"],
           f"{d['rmse_xy_m'] / d['rmse_xy_good_m']:.2f} x", gating=False)
     check("default 3-sigma coverage >= 90 %", d["coverage"] >= 0.90,
-          f"{100 * d['coverage']:.1f} %", gating=False)
-    check("no mirrored solution", all(r["mirrored"] == 0 for r in rows.values()),
-          f"{sum(r['mirrored'] for r in rows.values())} mirrored", gating=False)
-    # regression guards of what is reached (1.94 x and 75.6 % on 100 seeds)
-    check("default xy RMSE within 2.5 x the good-links solve (no regression)",
-          d["rmse_xy_m"] <= 2.5 * d["rmse_xy_good_m"],
-          f"{d['rmse_xy_m'] / d['rmse_xy_good_m']:.2f} x")
-    check("default 3-sigma coverage >= 70 % (no regression)", d["coverage"] >= 0.70,
           f"{100 * d['coverage']:.1f} %")
+    check("no mirrored solution", all(r["mirrored"] == 0 for r in rows.values()),
+          f"{sum(r['mirrored'] for r in rows.values())} mirrored")
+    # regression guard of what is reached (1.56 x on 100 seeds)
+    check("default xy RMSE within 1.8 x the good-links solve (no regression)",
+          d["rmse_xy_m"] <= 1.8 * d["rmse_xy_good_m"],
+          f"{d['rmse_xy_m'] / d['rmse_xy_good_m']:.2f} x")
     speed()
     print(f"\nrealistic site benchmark: {time.perf_counter() - t0:.0f} s, "
           f"{len(failures)} target(s) missed{': ' + ', '.join(failures) if failures else ''}")

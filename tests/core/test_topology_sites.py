@@ -193,3 +193,34 @@ def test_sandwich_covariance_covers_a_device_whose_links_are_biased():
     assert inside["biased", "laplace"] <= 0.3 * trials
     assert inside["biased", "sandwich"] >= 0.6 * trials
     assert inside["gaussian", "sandwich"] >= 0.9 * trials
+
+
+def test_nlos_heavy_site_lets_the_hidden_excesses_go(monkeypatch):
+    """On the realistic site (a quarter of the links NLOS, 4 % with a hidden +0.12..0.25 m)
+    the final one-sided Cauchy pass over the inliers brings the free anchors closer to the
+    truth than the least-squares fit of the same inliers; a hall without NLOS is left as the
+    least-squares fit (nothing rejected, so it does not count as NLOS-heavy)."""
+    from app.core import robust_cov
+
+    def free_sq(res, sc):
+        full = set(sc.survey.ids)
+        return sum(float(np.sum((res.position(d) - sc.position(d))[:2] ** 2))
+                   for d, r in zip(res.ids, res.roles) if r == "anchor" and d not in full)
+
+    scs = [scenarios.industrial(seed) for seed in range(1, 5)]
+    with_pass = sum(free_sq(solve_topology(sc.ranges, sc.survey), sc) for sc in scs)
+    monkeypatch.setattr(robust_cov, "NLOS_HEAVY_SHARE", 2.0)      # never NLOS-heavy
+    without = sum(free_sq(solve_topology(sc.ranges, sc.survey), sc) for sc in scs)
+    assert with_pass < 0.95 * without        # seeds 1-4: 0.135 against 0.150 m^2
+    monkeypatch.setattr(robust_cov, "NLOS_HEAVY_SHARE", 0.1)
+    hall = scenarios.hall(1000, nlos_fraction=0.0)
+    seen = []
+    real = robust_cov.downweight_long
+
+    def spy(model, done, should_stop=None):
+        out = real(model, done, should_stop)
+        seen.append(out is done)
+        return out
+    monkeypatch.setattr(robust_cov, "downweight_long", spy)
+    solve_topology(hall.ranges, hall.survey, SolveOptions(sigma_ga_m=hall.sigma_ga_m))
+    assert seen == [True]
