@@ -64,7 +64,7 @@ def test_realistic_site_few_seeds():
     assert s["mirrored"] == 0
     # horizontal error close to the solver's own with only the truly good links
     assert s["rmse_xy_m"] < 1.5 * s["rmse_xy_good_m"]
-    assert s["coverage"] >= 0.8
+    assert s["coverage"] >= 0.9         # seeds 1-4: 95.8 % (sandwich covariance)
     assert s["recall"] > 0.8
 
 
