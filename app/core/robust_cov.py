@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 MAX_UNKNOWNS = 600
 #: Largest dense Jacobian (observations x unknowns, floats) built on the way.
 MAX_JACOBIAN_FLOATS = 8_000_000
-#: Leverage cap in the HC2 correction (a row with h -> 1 fixes its own residual to 0).
+#: Leverage cap in the HC3 correction (a row with h -> 1 fixes its own residual to 0).
 _MAX_LEVERAGE = 0.95
 
 

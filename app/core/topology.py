@@ -206,8 +206,10 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
                                     prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2,
                                     heights.tag_normal_var(model, done, prep.is_tag))
     warnings += heights.ambiguity_notes(prep, done, amb)
-    widened = (robust_cov.sandwich(model, done.lin, done.cov, done.active,
-                                   done.weight) if est else None)
+    # the sandwich where the link model is known to be incomplete: an NLOS-heavy site, whose
+    # inliers went through the one-sided Cauchy pass (done.weight set)
+    widened = (robust_cov.sandwich(model, done.lin, done.cov, done.active, done.weight)
+               if est and done.weight is not None else None)
     if widened is not None:
         done.cov = widened
     result = assemble(prep, model, done, sigma, est, warnings, frame, survey is None, opts, delta)
