@@ -3,8 +3,10 @@
 solve_topology(ranges, survey, options) runs: checks (devices with too few ranges, a split
 ranging graph, the survey's usability), a mirror-safe start (app.core.initialise), the
 alignment to the survey trying both chiralities, a robust soft-L1 pass with tags kept below
-the anchors, the rejection loop of app.core.outliers, sigma_UWB a posteriori, the Laplace
-covariance (inverse Hessian, tags eliminated first) and the warnings a technician needs.
+the anchors, the rejection loop of app.core.outliers, sigma_UWB a posteriori, a re-solve of a
+site folded across a flat survey's plane, on NLOS-heavy sites the one-sided Cauchy pass and
+sandwich covariance of app.core.robust_cov, else the Laplace covariance (inverse Hessian,
+tags eliminated first), and the warnings a technician needs.
 """
 
 from __future__ import annotations
