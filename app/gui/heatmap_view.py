@@ -19,9 +19,11 @@ from app.gui import pgfix  # noqa: F401  (pyqtgraph issue 472)
 from PySide6.QtCore import QRectF, QTimer
 from PySide6.QtWidgets import QHBoxLayout, QLabel, QVBoxLayout, QWidget
 
-from app.gui.plot_labels import EllipseScaleBar, Labels, fit_legend, legend_below, place_labels
+from app.gui.plot_labels import (EllipseScaleBar, Labels, fit_legend, legend_below, place_labels,
+                                 set_legend_text)
+from app.gui.turns import TURNS
 from app.gui.views import (ANCHOR_COLOUR, ELLIPSE_COLOUR, REDRAW_MS, STOP_COLOUR, ellipse_polyline,
-                           enlargement, extent, stop_names)
+                           enlargement, extent, follow_data, stop_names)
 
 GREY = np.array([200, 200, 200, 255], dtype=np.uint8)
 _LUT = pg.colormap.get("viridis").getLookupTable(nPts=256, alpha=True)
@@ -128,6 +130,7 @@ class HeatmapView(QWidget):
         self.redraws = 0
         self._dirty = False
         self._relabel = False
+        self._recaption = False
         vb = pi.getViewBox()
         vb.sigResized.connect(self._needs_labels)
         vb.sigRangeChanged.connect(self._needs_labels)
@@ -154,13 +157,20 @@ class HeatmapView(QWidget):
         self._relabel = True
 
     def _tick(self) -> None:
+        # one step per turn, each followed by Qt's repaint before the next: the data, then
+        # the caption (its new text can re-lay the page out), then the labels
+        busy = self._dirty or self._recaption or (self._relabel and self.map is not None)
+        if not busy or not TURNS.take(self):
+            return  # nothing to do, or another view is at work in this pass
         if self._dirty:
             self._dirty = False
             self.redraws += 1
             self._redraw()
-            self._relabel = True
-            return  # the labels on the next tick: one event-loop pass does not do both
-        if self._relabel and self.map is not None:
+            self._recaption = self._relabel = True
+        elif self._recaption:
+            self._recaption = False
+            self._caption(self._caption_text())
+        else:
             self._relabel = False
             fit_legend(self.legend, self.plot.getViewBox().width())
             self.scale_bar.update_bar()
@@ -171,7 +181,7 @@ class HeatmapView(QWidget):
 
     def settled(self) -> bool:
         """Nothing left to draw or to label (a redraw, resize or zoom is pending otherwise)."""
-        return not self._dirty and not self._relabel
+        return not self._dirty and not self._relabel and not self._recaption
 
     def text_items(self) -> list[pg.TextItem]:
         """The labels on the map now (for the readability checks)."""
@@ -199,20 +209,36 @@ class HeatmapView(QWidget):
         arr = ellipse_polyline(a[:, :2], m.xy_axes_m, m.xy_angle_rad, scale)
         self.halo.setData(arr[:, 0], arr[:, 1])
         self.ellipses.setData(arr[:, 0], arr[:, 1])
-        self.legend.getLabel(self.ellipses).setText(
-            "anchor 3-sigma ellipse" if scale <= 1 else f"anchor 3-sigma ellipse, {scale:g}x enlarged")
+        set_legend_text(self.legend, self.ellipses, "anchor 3-sigma ellipse" if scale <= 1
+                        else f"anchor 3-sigma ellipse, {scale:g}x enlarged")
         self.scale_bar.set_scale(scale, big)
-        self.plot.getViewBox().autoRange(padding=0.04, items=[self.image, self.anchors, self.ellipses])
+        follow_data(self.plot.getViewBox(), [self.image, self.anchors, self.ellipses], padding=0.04)
         grad = np.linspace(lo, hi, 256)[None, :]
         self.bar_image.setImage(np.transpose(colours(grad, lo, hi), (1, 0, 2)), autoLevels=False)
         self.bar_image.setRect(QRectF(0, lo, 1, hi - lo))
-        self.bar.setYRange(lo, hi, padding=0)
-        self.bar.setXRange(0, 1, padding=0)
+        if self.bar.getViewBox().viewRange() != [[0.0, 1.0], [lo, hi]]:
+            self.bar.setRange(xRange=(0, 1), yRange=(lo, hi), padding=0)
+
+    def _caption_text(self) -> str:
+        m = self.map
+        if m is None:
+            return self.caption.text()
+        lo, hi = self.scale or (0.0, 1.0)
         worst = m.worst_sigma3_m
         best = float(np.nanmin(m.sigma3_m)) if np.isfinite(m.sigma3_m).any() else float("nan")
-        self.caption.setText(
-            f"At tag height z = {m.z_m:.2f} m: 3-sigma {best:.3f} to {worst:.3f} m over "
-            f"{100 * m.covered:.0f} % of the floor. Brighter = less accurate: add an anchor there "
-            "or record more tag stops."
-            + (f" The brightest colour means {hi:.3f} m or more." if self.clipped else "")
-            + f" {self.note}")
+        return (f"At tag height z = {m.z_m:.2f} m: 3-sigma {best:.3f} to {worst:.3f} m over "
+                f"{100 * m.covered:.0f} % of the floor. Brighter = less accurate: add an anchor "
+                "there or record more tag stops."
+                + (f" The brightest colour means {hi:.3f} m or more." if self.clipped else "")
+                + f" {self.note}")
+
+    def _caption(self, text: str) -> None:
+        """The words under the map; its height only grows (a caption one line shorter would
+        re-lay the page out and repaint every view at the next solve)."""
+        if text == self.caption.text():
+            return
+        self.caption.setText(text)
+        width = self.caption.width()
+        need = self.caption.heightForWidth(width) if self.caption.isVisible() and width > 200 else -1
+        if need > self.caption.minimumHeight():
+            self.caption.setMinimumHeight(need)

@@ -258,6 +258,7 @@ class EllipseScaleBar(pg.GraphicsWidget):
         self.font = label_font(8, False)
         self.text = ""
         self.bar_px = 0.0
+        self.shown: bool | None = None
         self.setMinimumWidth(10)
         self.setMaximumHeight(self.HEIGHT_PX)
         self.setMinimumHeight(self.HEIGHT_PX)
@@ -272,9 +273,11 @@ class EllipseScaleBar(pg.GraphicsWidget):
         # about as long as the largest ellipse is across
         self.length_m = nice_length(2 * largest_axis_m) if largest_axis_m > 0 else 0.0
         shown = self.factor > 1 and self.length_m > 0
-        self.setVisible(shown)
-        self.setMaximumHeight(self.HEIGHT_PX if shown else 0)
-        self.setMinimumHeight(self.HEIGHT_PX if shown else 0)
+        if shown != self.shown:  # a change of height re-lays the plot out
+            self.shown = shown
+            self.setVisible(shown)
+            self.setMaximumHeight(self.HEIGHT_PX if shown else 0)
+            self.setMinimumHeight(self.HEIGHT_PX if shown else 0)
         self.update_bar()
 
     def update_bar(self, *args) -> None:
@@ -304,3 +307,11 @@ class EllipseScaleBar(pg.GraphicsWidget):
         p.setFont(self.font)
         p.drawText(QRectF(12 + self.bar_px + 6, 0, max(self.size().width() - self.bar_px - 18, 1), h),
                    int(Qt.AlignmentFlag.AlignLeft | Qt.AlignmentFlag.AlignVCenter), self.text)
+
+
+def set_legend_text(legend: pg.LegendItem, item, text: str) -> None:
+    """Rename ``item``'s legend entry; nothing happens when the text is the same (pyqtgraph
+    re-lays the whole plot out for every setText, and the views re-label it all after)."""
+    label = legend.getLabel(item)
+    if label is not None and label.text != text:
+        label.setText(text)

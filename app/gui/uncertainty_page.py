@@ -17,6 +17,7 @@ from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLab
 
 from app.core.flow import PageId
 from app.gui.heatmap_view import HeatmapView
+from app.gui.turns import TURNS
 from app.gui.views import ElevationView
 from app.gui.widgets import FlowPage, ProgressRow
 from app.workflow import ranges as rg
@@ -80,6 +81,7 @@ class UncertaintyPage(FlowPage):
         self.last_start = 0.0
         self.revisiting: list[int] = []
         self.current_stop: tuple | None = None
+        self._texts_due = None
         ctx.solver.finished.connect(self._solved)
         ctx.solver.failed.connect(self._failed)
         ctx.solver.progressed.connect(self._progress)
@@ -142,7 +144,11 @@ class UncertaintyPage(FlowPage):
                                  f"from {out.rows} ranges.",
                                  stop_ids=[k for k, r in zip(res.ids, res.roles) if r == "tag"])
             self.elevation.set_data(m.anchor_ids, m.anchors_m, stops, m.xz_axes_m, m.xz_angle_rad)
-        # what did not change is left alone: every changed text re-lays the page out
+        self._texts_due = res  # shown in a turn of their own (app.gui.turns)
+
+    def _show_texts(self, res) -> None:
+        """The outliers table and the status line of a result; what did not change is left
+        alone (every changed text re-lays the page out and repaints its views)."""
         ranges = [o for o in res.outliers if o.coord is None]
         if self.outliers.rowCount() != len(ranges):
             self.outliers.setRowCount(len(ranges))
@@ -194,6 +200,9 @@ class UncertaintyPage(FlowPage):
 
     def refresh(self) -> None:
         ctx = self.ctx
+        if self._texts_due is not None and TURNS.take(self):
+            res, self._texts_due = self._texts_due, None
+            self._show_texts(res)
         if self.current_stop is not None:
             name, t0 = self.current_stop
             if time.monotonic() - t0 > ctx.stop_seconds / ctx.speed + ctx.collector.settle_s:

@@ -21,7 +21,9 @@ import pyqtgraph as pg
 from app.gui import pgfix  # noqa: F401  (pyqtgraph issue 472)
 from PySide6.QtCore import QTimer
 
-from app.gui.plot_labels import EllipseScaleBar, Labels, fit_legend, legend_below, place_labels
+from app.gui.plot_labels import (EllipseScaleBar, Labels, fit_legend, legend_below, place_labels,
+                                 set_legend_text)
+from app.gui.turns import TURNS
 
 REDRAW_MS = 40  # 25 Hz
 OUTLIER_COLOUR = "#c62828"
@@ -87,6 +89,26 @@ def ellipse_polyline(centres_xy, axes, angles, scale: float) -> np.ndarray:
     return np.vstack(pts) if pts else np.zeros((0, 2))
 
 
+def follow_data(vb: pg.ViewBox, items, padding: float, tolerance: float = 0.02) -> bool:
+    """Set the view's range to the items' bounds (``autoRange``), unless they moved by less
+    than ``tolerance`` of their size on every side since the range was last set for them: a
+    new range re-draws both axes and moves every label, for a picture that looks the same.
+    True when the range was set."""
+    rect = vb.childrenBoundingRect(items=items)
+    if rect is None or not rect.isValid():
+        return False
+    last = getattr(vb, "followed_rect", None)
+    if last is not None:
+        w, h = max(rect.width(), 1e-9), max(rect.height(), 1e-9)
+        moved = (abs(rect.left() - last.left()) / w, abs(rect.right() - last.right()) / w,
+                 abs(rect.top() - last.top()) / h, abs(rect.bottom() - last.bottom()) / h)
+        if max(moved) < tolerance:
+            return False
+    vb.autoRange(padding=padding, items=items)
+    vb.followed_rect = rect
+    return True
+
+
 class _View(pg.PlotWidget):
     """A PlotWidget with metre axes, an aspect lock, labels, a legend below and the timer."""
 
@@ -119,12 +141,14 @@ class _View(pg.PlotWidget):
         self._relabel = True
 
     def _tick(self) -> None:
+        if not (self._dirty or self._relabel) or not TURNS.take(self):
+            return  # nothing to do, or another view is at work in this pass
         if self._dirty:
             self._dirty = False
             self.redraws += 1
             self.redraw()
             # the data alone sets the range (not the labels of the previous placement)
-            self.getViewBox().autoRange(padding=0.1, items=self.data_items())
+            follow_data(self.getViewBox(), self.data_items(), padding=0.1)
             self._relabel = True
             return  # the labels on the next tick: one event-loop pass does not do both
         if self._relabel:
@@ -258,7 +282,7 @@ class FloorPlanView(_View):
         self._ellipses.setData(arr[:, 0], arr[:, 1])
         name = ("anchor 3-sigma ellipse" if self.ellipse_scale <= 1
                 else f"anchor 3-sigma ellipse, {self.ellipse_scale:g}x enlarged")
-        self.legend.getLabel(self._ellipses).setText(name)
+        set_legend_text(self.legend, self._ellipses, name)
         self.scale_bar.set_scale(self.ellipse_scale, big)
 
 
@@ -304,5 +328,5 @@ class ElevationView(_View):
         arr = ellipse_polyline(a[:, [0, 2]], axes, ang, scale)
         self._ellipses.setData(arr[:, 0], arr[:, 1])
         name = "anchor 3-sigma ellipse" if scale <= 1 else f"anchor 3-sigma ellipse, {scale:g}x"
-        self.legend.getLabel(self._ellipses).setText(name)
+        set_legend_text(self.legend, self._ellipses, name)
         self.scale_bar.set_scale(scale, big)
