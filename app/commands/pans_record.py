@@ -22,7 +22,8 @@ from typing import Sequence
 
 from app.core.tables import format_float, write_csv
 from app.errors import InputError, LinkError
-from app.link.pans import MAX_DISTANCE_M, LecLine, PansSession, open_port
+from app.link.pans import BAUDRATE, MAX_DISTANCE_M, LecLine, PansSession
+from app.link.transport import SerialLink
 
 HEADER = ("from", "to", "range_m", "time_s", "tag_x", "tag_y", "tag_z", "tag_qf",
           "anchor_x", "anchor_y", "anchor_z")
@@ -128,7 +129,8 @@ def run(args: argparse.Namespace) -> int:
     folder = Path(args.output).parent
     if not folder.is_dir():  # before recording, so nothing recorded is lost to a typo
         raise InputError(f"{args.output}: folder {folder} does not exist")
-    port = open_port(args.port)
+    port = SerialLink(args.port, baudrate=BAUDRATE)
+    port.open()  # LinkError (exit 3) when it cannot be opened
     interrupted = False
     failure: LinkError | None = None
     accepted: list[tuple[float, LecLine]] = []
@@ -147,10 +149,7 @@ def run(args: argparse.Namespace) -> int:
                 raise
             failure = exc
     finally:
-        try:
-            port.close()
-        except OSError:  # an unplugged port may fail to close; nothing is left to save
-            pass
+        port.close()  # safe on an unplugged port
     stats = session.stats
     if args.split_stops is None:
         ids: list[str | None] = [args.tag] * len(accepted)

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterator, Sequence
 
 from app.errors import InputError, LinkError, ProtocolError
+from app.link.transport import Link
 
 log = logging.getLogger(__name__)
 
@@ -224,20 +225,6 @@ class LineBuffer:
         return tail.endswith(PROMPT) or tail.startswith(PROMPT)
 
 
-def open_port(url: str, *, baudrate: int = BAUDRATE, read_timeout_s: float = 0.05):
-    """Open a serial port by path or pyserial URL; the one place that touches pyserial.
-
-    Raises LinkError (exit 3) with one line when it cannot be opened.
-    """
-    import serial  # link layer only
-
-    try:
-        return serial.serial_for_url(url, baudrate=baudrate, timeout=read_timeout_s)
-    except (serial.SerialException, OSError, ValueError) as exc:
-        reason = " ".join(str(getattr(exc, "strerror", None) or exc).split())
-        raise LinkError(f"cannot open serial port {url}: {reason}") from None
-
-
 def _prompted(text: str) -> bool:
     return text.lstrip(" \t").startswith(PROMPT)
 
@@ -250,13 +237,14 @@ def _preview(raw: bytes | bytearray, limit: int = 160) -> str:
 
 
 class PansSession:
-    """A PANS shell over any port with ``read(n)``, ``write(b)`` and ``in_waiting``.
+    """A PANS shell over an open :class:`app.link.transport.Link`: the project's serial
+    transport (``SerialLink(port, baudrate=BAUDRATE)``) or the simulated board's loopback.
 
     Parameters
     ----------
-    port : an open pyserial port, or a fake with the same three members (its read timeout
-        should be short, about 50 ms: it is the polling interval).
-    name : port name used in messages.
+    link : the open link (its errors are LinkError with one line: a lost board is exit 3).
+    name : port name used in messages (default: the link's).
+    poll_s : how long one read waits for bytes [s].
     timeout_s : how long to wait for the prompt and for each command's reply.
     quiet_s : after a command, a prompt followed by this long without bytes counts as the
         end of the reply when the shell did not echo the command.
@@ -265,11 +253,12 @@ class PansSession:
     clock : monotonic time source [s] (a fake in tests).
     """
 
-    def __init__(self, port, *, name: str | None = None, timeout_s: float = 3.0,
-                 quiet_s: float = 0.3, settle_s: float = 0.5,
+    def __init__(self, link: Link, *, name: str | None = None, poll_s: float = 0.05,
+                 timeout_s: float = 3.0, quiet_s: float = 0.3, settle_s: float = 0.5,
                  clock: Callable[[], float] = time.monotonic, max_distance_m: float = MAX_DISTANCE_M) -> None:
-        self._port = port
-        self.name = name or getattr(port, "name", None) or "the port"
+        self._link = link
+        self.name = name or getattr(link, "name", None) or "the port"
+        self.poll_s = poll_s
         self.timeout_s = timeout_s
         self.quiet_s = quiet_s
         self.settle_s = settle_s
@@ -282,23 +271,11 @@ class PansSession:
 
     # -- bytes ----------------------------------------------------------------------------
     def _write(self, data: bytes) -> None:
-        try:
-            self._port.write(data)
-        except OSError as exc:  # pyserial SerialException is an OSError (unplugged board)
-            raise LinkError(f"{self.name}: write failed ({exc})") from None
+        self._link.send(data)
 
-    def _waiting(self) -> int:
-        try:
-            return int(getattr(self._port, "in_waiting", 0) or 0)
-        except OSError as exc:
-            raise LinkError(f"{self.name}: read failed, board unplugged? ({exc})") from None
-
-    def _read(self) -> tuple[bytes, list[str]]:
-        waiting = self._waiting()
-        try:
-            data = self._port.read(waiting if waiting > 0 else 1)
-        except OSError as exc:
-            raise LinkError(f"{self.name}: read failed, board unplugged? ({exc})") from None
+    def _read(self, timeout_s: float | None = None) -> tuple[bytes, list[str]]:
+        """Bytes that came within ``timeout_s`` (default poll_s) and the lines they end."""
+        data = self._link.read(self.poll_s if timeout_s is None else timeout_s)
         self._rx_count += len(data)
         return data, self._buf.feed(data) if data else []
 
@@ -308,10 +285,7 @@ class PansSession:
 
         Raises LinkError naming what was received when no prompt comes within timeout_s.
         """
-        try:  # bytes from before we came are not an answer
-            getattr(self._port, "reset_input_buffer", lambda: None)()
-        except OSError as exc:
-            raise LinkError(f"{self.name}: cannot use the port ({exc})") from None
+        self._link.discard_input()  # bytes from before we came are not an answer
         start = self._clock()
         received = bytearray()
         saw_stream = False
@@ -341,8 +315,11 @@ class PansSession:
         """Send a command line; the lines received until the next prompt (echo removed)."""
         limit = self.timeout_s if timeout_s is None else timeout_s
         lines: list[str] = []
-        while self._waiting() > 0:  # what came before the send
-            lines += self._read()[1]
+        while True:  # what came before the send
+            data, new = self._read(0.0)
+            lines += new
+            if not data:
+                break
         rx_before = self._rx_count
         self._write(cmd.encode("ascii") + b"\r")
         start = last_rx = self._clock()

@@ -16,9 +16,9 @@ corruption that keeps the format but changes a distance, id or position cannot b
 any parser; the board draws another one instead (a harmless one, e.g. a lost ``POS`` block,
 is kept and counted as such).
 
-Serve it with :class:`PtyServer` (a pseudo-terminal in raw mode; ``.path`` opens like a
-serial port) or :class:`LoopbackPort` (an in-process stand-in for a pyserial port, like
-``loop://``, optionally on a virtual clock). ``python -m app.link.pans_sim`` serves the demo
+Serve it with :class:`app.link.sim.ptyport.PtyServer` (the simulator's pseudo-terminal in
+raw mode; ``.path`` opens like a serial port) or :class:`LoopbackLink` (an in-process
+:class:`app.link.transport.Link`, like ``loop://``, optionally on a virtual clock). ``python -m app.link.pans_sim`` serves the demo
 site's tag path on a pseudo-terminal.
 """
 
@@ -27,17 +27,18 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import re
-import select
 import threading
 import time
-import tty
 import zlib
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
+
+from app.errors import LinkError
+from app.link.sim.ptyport import PtyServer
+from app.link.transport import Link
 
 log = logging.getLogger(__name__)
 
@@ -327,113 +328,51 @@ class PansBoard:
         return ",".join(fields)
 
 
-class LoopbackPort:
-    """An in-process stand-in for a pyserial port wired to a board (like ``loop://``).
+class LoopbackLink(Link):
+    """An in-process :class:`app.link.transport.Link` wired to a board (like ``loop://``).
 
-    With ``clock=None`` it runs on a virtual clock that a read without data advances by the
-    read timeout (or to the next stream line): sessions run instantly and deterministically.
+    With ``clock=None`` it runs on a virtual clock that a read without data advances by its
+    timeout (or to the next stream line): sessions run instantly and deterministically.
     Pass ``time.monotonic`` for real time. ``.clock`` is the clock to give the session.
     """
 
     def __init__(self, board: PansBoard, *, clock: Callable[[], float] | None = None,
-                 timeout: float = 0.05, name: str = "pans-sim://loopback") -> None:
-        self.board, self.timeout, self.name = board, timeout, name
+                 name: str = "pans-sim://loopback") -> None:
+        self.board, self.name = board, name
         self._virtual = clock is None
         self._now = 0.0
         self.clock: Callable[[], float] = (lambda: self._now) if clock is None else clock
-        self._rx = bytearray()
-        self.is_open = True
+        self._open = True
 
-    def _pull(self) -> None:
-        self._rx += self.board.take_output(self.clock())
+    def open(self) -> None:
+        self._open = True
+
+    def close(self) -> None:
+        self._open = False
 
     @property
-    def in_waiting(self) -> int:
-        self._pull()
-        return len(self._rx)
+    def is_open(self) -> bool:
+        return self._open
 
-    def write(self, data: bytes) -> int:
+    def send(self, data: bytes) -> None:
+        if not self._open:
+            raise LinkError(f"{self.name}: port is not open")
         self.board.feed(bytes(data), self.clock())
-        return len(data)
 
-    def read(self, size: int = 1) -> bytes:
-        self._pull()
-        if not self._rx:
-            now = self.clock()
-            due = self.board.next_due_s()
-            wait = self.timeout if due is None else min(self.timeout, max(0.0, due - now))
-            if self._virtual:
-                self._now = now + wait
-            else:
-                time.sleep(wait)
-            self._pull()
-        out = bytes(self._rx[:size])
-        del self._rx[:size]
-        return out
-
-    def reset_input_buffer(self) -> None:
-        self._pull()
-        self._rx.clear()
-
-    def close(self) -> None:
-        self.is_open = False
-
-
-class PtyServer:
-    """Serves a board on a pseudo-terminal in raw mode; ``path`` opens like a serial port.
-
-    Use as a context manager; one thread, stopped and joined on exit.
-    """
-
-    def __init__(self, board: PansBoard) -> None:
-        self.board = board
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # no echo, no CR/LF translation: bytes pass unchanged
-        os.set_blocking(self._master, False)
-        self.path = os.ttyname(self._slave)
-        self._wake_r, self._wake_w = os.pipe()
-        self._running = False
-        self._thread = threading.Thread(target=self._loop, name="pans-sim-pty", daemon=True)
-
-    def __enter__(self) -> "PtyServer":
-        self._running = True
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self._running:
-            self._running = False
-            os.write(self._wake_w, b"x")
-            self._thread.join(timeout=10)
-        for fd in (self._master, self._slave, self._wake_r, self._wake_w):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-
-    def _loop(self) -> None:
-        pending = bytearray()
-        while self._running:
-            pending += self.board.take_output(time.monotonic())
-            due = self.board.next_due_s()
-            wait = 0.2 if due is None else min(0.2, max(0.0, due - time.monotonic()))
-            writers = [self._master] if pending else []
-            readable, writable, _ = select.select([self._master, self._wake_r], writers, [], wait)
-            if self._master in readable:
-                try:
-                    data = os.read(self._master, 4096)
-                except (BlockingIOError, OSError):
-                    data = b""
-                if data:
-                    self.board.feed(data, time.monotonic())
-            if writable and pending:
-                try:
-                    del pending[: os.write(self._master, bytes(pending[:4096]))]
-                except BlockingIOError:
-                    pass
+    def read(self, timeout: float) -> bytes:
+        if not self._open:
+            raise LinkError(f"{self.name}: port is not open")
+        out = self.board.take_output(self.clock())
+        if out or timeout <= 0:
+            return out
+        now = self.clock()
+        due = self.board.next_due_s()
+        wait = timeout if due is None else min(timeout, max(0.0, due - now))
+        if self._virtual:
+            self._now = now + wait
+        else:
+            time.sleep(wait)
+        return self.board.take_output(self.clock())
 
 
 def board_from_site(site_path: str, **kw) -> PansBoard:

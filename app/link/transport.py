@@ -3,7 +3,8 @@
 Two implementations of the same small interface: :class:`SerialLink` (pyserial: a serial
 port path, or a URL such as ``loop://``, ``socket://host:port``, ``rfc2217://host:port``)
 on the laptop side, and :class:`FdLink` over a file descriptor (the simulator's end of a
-pseudo-terminal). Failures raise :class:`app.errors.LinkError` with one clear line.
+pseudo-terminal). The device links (SLIP frames, 921600 Bd) and the PANS text shell
+(app.link.pans, 115200 Bd, lines) both run over them. Failures raise :class:`app.errors.LinkError` with one clear line.
 """
 
 from __future__ import annotations
@@ -47,6 +48,14 @@ class Link(ABC):
     @abstractmethod
     def is_open(self) -> bool:
         """True between a successful open() and close() or a failure."""
+
+    def discard_input(self) -> int:
+        """Drop the bytes received and not read yet (a text shell's old output is no answer
+        to the next command); how many there were."""
+        dropped = 0
+        while chunk := self.read(0.0):
+            dropped += len(chunk)
+        return dropped
 
     def __enter__(self) -> "Link":
         self.open()
@@ -94,6 +103,20 @@ class SerialLink(Link):
     @property
     def is_open(self) -> bool:
         return self._port is not None
+
+    def discard_input(self) -> int:
+        """Drop what the driver holds unread (pyserial's ``reset_input_buffer``)."""
+        import serial
+
+        if self._port is None:
+            raise LinkError(f"{self.name}: port is not open")
+        try:
+            waiting = self._port.in_waiting
+            self._port.reset_input_buffer()
+        except (serial.SerialException, OSError) as exc:
+            self.close()
+            raise LinkError(f"{self.name}: cannot use the port ({_reason(exc)})") from None
+        return int(waiting or 0)
 
     def send(self, data: bytes) -> None:
         import serial

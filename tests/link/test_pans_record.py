@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 from app.commands.pans_record import HEADER, split_stops
-from app.link.pans import AnchorRange, LecLine, PansSession, open_port
-from app.link.pans_sim import PansBoard, PtyServer
+from app.link.pans import BAUDRATE, AnchorRange, LecLine, PansSession
+from app.link.pans_sim import PansBoard
+from app.link.sim.ptyport import PtyServer
+from app.link.transport import SerialLink
 from tests.helpers import ROOT, run_uwbc
 
 ANCHORS = [("022E", (0.0, 0.0, 2.5)), ("9280", (8.0, 0.0, 2.7)), ("DCAE", (8.0, 8.0, 2.5)),
@@ -97,7 +99,7 @@ def test_a_port_that_cannot_be_opened_is_exit_3_in_one_line(tmp_path):
     proc = run_uwbc("pans-record", tmp_path / "ttyUSB9", "--seconds", "1", "-o", tmp_path / "r.csv")
     assert proc.returncode == 3
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
-    assert proc.stderr.startswith(f"uwbc pans-record: cannot open serial port {tmp_path / 'ttyUSB9'}")
+    assert proc.stderr.startswith(f"uwbc pans-record: {tmp_path / 'ttyUSB9'}: cannot open the port (")
     assert not (tmp_path / "r.csv").exists()
 
 
@@ -149,7 +151,8 @@ def test_a_missing_output_folder_is_exit_2_before_recording(tmp_path):
 def test_session_over_the_pseudo_terminal_sets_and_reads_the_position():
     board = PansBoard(ANCHORS, [(2, 2, 1)])
     with PtyServer(board) as server:
-        port = open_port(server.path)
+        port = SerialLink(server.path, baudrate=BAUDRATE)
+        port.open()
         try:
             session = PansSession(port, name=server.path)
             session.wake()
@@ -196,7 +199,8 @@ def test_a_board_lost_mid_recording_keeps_what_was_recorded(tmp_path):
     # the pseudo-terminal is gone, as if the USB cable had been pulled
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 3, stderr
-    assert stderr.count("\n") == 1 and "read failed" in stderr
+    # the shared transport's words for a vanished port (app.link.transport.SerialLink)
+    assert stderr.count("\n") == 1 and re.search(r"(device disconnected|read failed)", stderr)
     accepted, _ = _summary(stdout)
     assert accepted >= 20
     assert len(_read(out)) == 4 * accepted

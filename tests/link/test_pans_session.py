@@ -7,15 +7,16 @@ import pytest
 
 from app.errors import InputError, LinkError, ProtocolError
 from app.link.pans import LecLine, LineBuffer, PansSession, classify_line
-from app.link.pans_sim import LoopbackPort, PansBoard, pans_id, wellformed
+from app.link.transport import Link
+from app.link.pans_sim import LoopbackLink, PansBoard, pans_id, wellformed
 
 ANCHORS = [("022E", (0.0, 0.0, 2.5)), ("9280", (8.0, 0.0, 2.7)), ("DCAE", (8.0, 8.0, 2.5)),
            ("5431", (0.0, 8.0, 3.0)), ("A1B2", (4.0, 12.0, 2.8))]
 NOISE_M = 0.03
 
 
-def _session(board: PansBoard, **kw) -> tuple[PansSession, LoopbackPort]:
-    port = LoopbackPort(board)
+def _session(board: PansBoard, **kw) -> tuple[PansSession, LoopbackLink]:
+    port = LoopbackLink(board)
     return PansSession(port, clock=port.clock, **kw), port
 
 
@@ -77,8 +78,11 @@ def test_aps_takes_whole_millimetres_only():
         session.set_anchor_position(2**31, 0, 0)
 
 
-class ScriptedPort:
+class ScriptedPort(Link):
     """A shell that answers command lines with fixed text (echo optional), virtual time."""
+
+    open = close = lambda self: None
+    is_open = True
 
     def __init__(self, replies: dict[str, str], echo: bool = True) -> None:
         self.replies, self.echo = replies, echo
@@ -90,9 +94,7 @@ class ScriptedPort:
     def clock(self) -> float:
         return self.now
 
-    in_waiting = property(lambda self: len(self._rx))
-
-    def write(self, data: bytes) -> int:
+    def send(self, data: bytes) -> None:
         for b in data:
             if b != 13:
                 self._line.append(b)
@@ -102,13 +104,12 @@ class ScriptedPort:
             if self.echo:
                 self._rx += cmd.encode() + b"\r\n"
             self._rx += self.replies.get(cmd, "").encode() + b"dwm> "
-        return len(data)
 
-    def read(self, size: int = 1) -> bytes:
+    def read(self, timeout: float) -> bytes:
         if not self._rx:
-            self.now += 0.05
-        out = bytes(self._rx[:size])
-        del self._rx[:size]
+            self.now += timeout
+        out = bytes(self._rx)
+        self._rx.clear()
         return out
 
 
@@ -129,7 +130,7 @@ def test_a_shell_without_echo_still_answers_after_a_quiet_prompt():
 
 def test_a_command_without_reply_times_out_with_what_was_received():
     port = ScriptedPort({})
-    port.write = lambda data: len(data)  # a board that stopped listening
+    port.send = lambda data: None  # a board that stopped listening
     session = PansSession(port, clock=port.clock, timeout_s=1.0)
     with pytest.raises(LinkError, match="no reply to 'apg' .* within 1 s"):
         session.command("apg")

@@ -7,6 +7,9 @@ same information a USB CDC device gets from the host's DTR line. The device writ
 once a host has opened the port and flushed its input (pyserial does on open) or has sent a
 frame, so nothing it writes is flushed away.
 
+:class:`PtyServer` serves a simpler byte device (the PANS board) on the same kind of raw
+pty, without the USB life cycle.
+
 Unplug: stop writing, let the host read what is already in the pty (waiting at most
 DRAIN_TIMEOUT_S), then close the master and remove the symlink; frames the host had not
 fully read by then are logged as lost in transit. Replug: a new pty behind the same symlink.
@@ -22,6 +25,7 @@ import secrets
 import select
 import struct
 import termios
+import threading
 import time
 import tty
 from collections import deque
@@ -43,6 +47,15 @@ WRITE_QUEUE = 64
 #: of 64 bytes per 1 ms frame is 1.216 MB/s on an idle bus; about 1 MB/s in practice. The
 #: device writes no faster; what it cannot send waits in its buffer.
 USB_CDC_BYTES_PER_S = 1_000_000
+
+
+def open_raw_pty() -> tuple[int, int, str]:
+    """A pseudo-terminal in raw mode (no echo, no CR/LF translation: bytes pass unchanged):
+    (master fd, non-blocking; slave fd; slave path, which opens like a serial port)."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    return master, slave, os.ttyname(slave)
 
 
 class PtyPort:
@@ -79,12 +92,9 @@ class PtyPort:
     # --- plug / unplug -----------------------------------------------------------------
     def plug(self) -> None:
         """Create the pty and the symlink (a device appearing on the USB bus)."""
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        self.slave_name = os.ttyname(slave)
+        master, slave, self.slave_name = open_raw_pty()
         os.close(slave)  # the host opens it; POLLHUP tells us when nobody has it open
         fcntl.ioctl(master, termios.TIOCPKT, struct.pack("i", 1))
-        os.set_blocking(master, False)
         self.master = master
         # A fresh, unpredictable name for the new link (never one planted beforehand).
         tmp = self.link_path.with_name(f".{self.link_path.name}.{secrets.token_hex(8)}.new")
@@ -312,3 +322,63 @@ class PtyPort:
             self._fill()
         while len(self.sent) > 1024:
             self.sent.popleft()
+
+
+class PtyServer:
+    """Serves a byte device that needs no USB life cycle on a raw pseudo-terminal (the PANS
+    board of app.link.pans_sim): ``path`` opens like a serial port.
+
+    The device has ``feed(data, now_s)``, ``take_output(now_s) -> bytes`` and
+    ``next_due_s() -> float | None`` (when it next has output without input), on the
+    monotonic clock. One thread; use as a context manager (stopped and joined on exit). The
+    slave end stays open here, so a host may close and open the port again; closing the
+    server is the cable pulled (the host's next read fails).
+    """
+
+    def __init__(self, device) -> None:
+        self.device = device
+        self._master, self._slave, self.path = open_raw_pty()
+        self._wake_r, self._wake_w = os.pipe()
+        self._running = False
+        self._thread = threading.Thread(target=self._loop, name="sim-pty-server", daemon=True)
+
+    def __enter__(self) -> "PtyServer":
+        self._running = True
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._running:
+            self._running = False
+            os.write(self._wake_w, b"x")
+            self._thread.join(timeout=10)
+        for fd in (self._master, self._slave, self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def _loop(self) -> None:
+        pending = bytearray()
+        dev = self.device
+        while self._running:
+            pending += dev.take_output(time.monotonic())
+            due = dev.next_due_s()
+            wait = 0.2 if due is None else min(0.2, max(0.0, due - time.monotonic()))
+            writers = [self._master] if pending else []
+            readable, writable, _ = select.select([self._master, self._wake_r], writers, [], wait)
+            if self._master in readable:
+                try:
+                    data = os.read(self._master, 4096)
+                except OSError:
+                    data = b""
+                if data:
+                    dev.feed(data, time.monotonic())
+            if writable and pending:
+                try:
+                    del pending[: os.write(self._master, bytes(pending[:4096]))]
+                except BlockingIOError:
+                    pass
