@@ -18,6 +18,7 @@ from PySide6.QtCore import QObject, QTimer
 from PySide6.QtWidgets import QApplication
 
 from app.core.flow import PageId
+from app.gui.turns import painting_everything
 from app.resources import RESOURCES
 
 log = logging.getLogger(__name__)
@@ -94,7 +95,8 @@ class Autopilot(QObject):
             return
         pid = PageId(self.wizard.currentId())
         path = self.shots / f"{int(pid):02d}-{pid.name.lower()}.png"
-        self.wizard.grab().save(str(path))
+        with painting_everything():
+            self.wizard.grab().save(str(path))
         self.saved.append(path)
 
     def _shoot_and_next(self) -> None:

@@ -23,7 +23,7 @@ from app.gui.plot_labels import (EllipseScaleBar, Labels, fit_legend, legend_bel
                                  set_legend_text)
 from app.gui.turns import TURNS
 from app.gui.views import (ANCHOR_COLOUR, ELLIPSE_COLOUR, REDRAW_MS, STOP_COLOUR, ellipse_polyline,
-                           enlargement, extent, follow_data, stop_names)
+                           TurnPlotWidget, enlargement, extent, follow_data, stop_names)
 
 GREY = np.array([200, 200, 200, 255], dtype=np.uint8)
 _LUT = pg.colormap.get("viridis").getLookupTable(nPts=256, alpha=True)
@@ -68,7 +68,7 @@ class HeatmapView(QWidget):
 
     def __init__(self, parent=None) -> None:
         super().__init__(parent)
-        self.plot = pg.PlotWidget()
+        self.plot = TurnPlotWidget()
         self.plot.setAspectLocked(True)
         self.plot.setLabel("bottom", "x [m]")
         self.plot.setLabel("left", "y [m]")
@@ -98,7 +98,7 @@ class HeatmapView(QWidget):
         self.stop_labels = Labels(pi, STOP_COLOUR, point_size=8, bold=False)
         self.scale_bar = EllipseScaleBar(pi)
         self.floor_plan = None
-        self.bar = pg.PlotWidget()
+        self.bar = TurnPlotWidget()
         self.bar.setFixedWidth(96)
         self.bar.setMouseEnabled(False, False)
         self.bar.hideAxis("bottom")

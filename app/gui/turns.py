@@ -63,3 +63,65 @@ class Turns:
 
 #: The GUI thread's turns (every view of the wizard asks this one).
 TURNS = Turns()
+
+
+#: Set while a picture of the whole window is taken (:func:`painting_everything`).
+_FORCED = [0]
+#: A deferred repaint is tried again after this long [ms].
+RETRY_MS = 20
+
+
+class painting_everything:
+    """``with painting_everything(): widget.grab()``: every view paints now (a screenshot
+    must show the views as they are, not the picture of their last turn)."""
+
+    def __enter__(self):
+        _FORCED[0] += 1
+        return self
+
+    def __exit__(self, *exc) -> None:
+        _FORCED[0] -= 1
+
+
+class PaintsInTurns:
+    """Mixin for a pyqtgraph GraphicsView: a repaint is a heavy step that takes a turn.
+
+    A page switch or a re-layout asks every view of the page to repaint in one pass; with
+    this mixin a view whose turn it is not keeps the picture it last painted (its viewport
+    is opaque: Qt leaves the pixels there) and repaints at its turn, a few tens of ms later.
+    Where there is no picture yet (just shown, or resized) it shows the background colour.
+    """
+
+    def _init_turns(self) -> None:
+        from PySide6.QtCore import Qt
+
+        self._painted_size = None
+        self._retry_due = False
+        self.viewport().setAttribute(Qt.WidgetAttribute.WA_OpaquePaintEvent, True)
+        self.deferred_paints = 0
+
+    def paintEvent(self, ev) -> None:  # noqa: N802 - Qt's name
+        vp = self.viewport()
+        size = vp.size()
+        if _FORCED[0] or TURNS.take(self):
+            super().paintEvent(ev)
+            self._painted_size = size if vp.isVisible() else None
+            return
+        self.deferred_paints += 1
+        if self._painted_size != size:  # no picture of this size: the background for now
+            from PySide6.QtGui import QPainter
+
+            painter = QPainter(vp)
+            painter.fillRect(ev.rect(), self.backgroundBrush())
+            painter.end()
+        if not self._retry_due:
+            self._retry_due = True
+            QTimer.singleShot(RETRY_MS, self._retry_paint)
+
+    def _retry_paint(self) -> None:
+        self._retry_due = False
+        self.viewport().update()
+
+    def hideEvent(self, ev) -> None:  # noqa: N802 - Qt's name
+        self._painted_size = None  # the pixels there belong to another page once shown again
+        super().hideEvent(ev)

@@ -23,7 +23,7 @@ from PySide6.QtCore import QTimer
 
 from app.gui.plot_labels import (EllipseScaleBar, Labels, fit_legend, legend_below, place_labels,
                                  set_legend_text)
-from app.gui.turns import TURNS
+from app.gui.turns import TURNS, PaintsInTurns
 
 REDRAW_MS = 40  # 25 Hz
 OUTLIER_COLOUR = "#c62828"
@@ -109,7 +109,15 @@ def follow_data(vb: pg.ViewBox, items, padding: float, tolerance: float = 0.02) 
     return True
 
 
-class _View(pg.PlotWidget):
+class TurnPlotWidget(PaintsInTurns, pg.PlotWidget):
+    """A PlotWidget that repaints in its turn (app.gui.turns)."""
+
+    def __init__(self, parent=None, **kw) -> None:
+        super().__init__(parent, **kw)
+        self._init_turns()
+
+
+class _View(TurnPlotWidget):
     """A PlotWidget with metre axes, an aspect lock, labels, a legend below and the timer."""
 
     def __init__(self, title: str, xlabel: str, ylabel: str, parent=None) -> None:

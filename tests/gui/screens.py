@@ -24,6 +24,7 @@ import pyqtgraph as pg
 
 from tests.fixtures import scenarios
 from app.core.flow import DeviceCal, PageId
+from app.gui.turns import painting_everything
 from app.gui.context import SolveOutcome
 from app.workflow import solver
 from tests.gui.readability import (plot_problems, sibling_problems, text_item_problems,
@@ -181,7 +182,8 @@ def render(wizard, outcomes, size: tuple[int, int], out_dir: Path, tag: str) -> 
         _settle(app, 100)
         _wait(app, lambda: all(v.settled() for v in views), "the plot labels")
         name = f"{int(pid):02d}-{pid.name.lower()}"
-        wizard.grab().save(str(out_dir / f"{tag}-{name}.png"))
+        with painting_everything():  # every view as it is now, not at its next turn
+            wizard.grab().save(str(out_dir / f"{tag}-{name}.png"))
         found = widget_problems(wizard) + sibling_problems(wizard)
         for vname, view in plots_of(page).items():
             found += text_item_problems(vname, view.text_items())

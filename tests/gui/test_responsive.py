@@ -3,7 +3,8 @@
 A 10 ms QTimer on the GUI thread measures, between two beats, the processor time the GUI
 thread spent (app.gui.watchdog.StallWatch): the cost of whatever the event loop ran in
 between, whatever the machine's load. Exports, fits, solves, clock offsets and database
-writes run elsewhere; a beat with more than 50 ms of GUI-thread work fails.
+writes run elsewhere, and the views take turns (app.gui.turns: one redraw, label placement
+or repaint per event-loop pass); a beat with more than 50 ms of GUI-thread work fails.
 """
 
 from __future__ import annotations
@@ -44,17 +45,40 @@ def watched(qapp, tmp_path_factory):
     return pilot.watch
 
 
-@pytest.mark.xfail(strict=False, reason="known: on a loaded machine the topology page now and "
-                   "then reaches 50-55 ms (a repaint of the floor plan with the ranging graph and "
-                   "the exchange batches in one event-loop pass); verify and export stay under")
 def test_the_step_pages_never_keep_the_gui_thread_busy_for_50_ms(watched):
     assert watched.beats > 1000  # it watched the whole run
     slow = sorted(watched.slow, reverse=True)
     assert not [p for _, p in slow if p != "uncertainty"], (watched.summary(), slow[:10])
 
 
-@pytest.mark.xfail(strict=False, reason="known: on the uncertainty page a new map still costs "
-                   "50-140 ms of GUI time in one event-loop pass (the relayout and repaint of the "
-                   "heatmap and elevation views after a solve)")
 def test_no_gui_thread_call_takes_more_than_50_ms(watched):
     assert watched.worst_cpu_s <= LIMIT_S, (watched.summary(), sorted(watched.slow)[-10:])
+
+
+def test_the_watch_sees_a_view_that_redraws_too_long(qtbot):
+    """The heartbeat is the measure of the tests above: 60 ms of work in one view's redraw
+    (the kind of stall they guard against) must show as one beat over the limit."""
+    import time
+
+    from app.gui.views import ElevationView
+    from app.gui.watchdog import StallWatch
+
+    view = ElevationView()
+    qtbot.addWidget(view)
+    view.show()
+    slow_redraw = view.redraw
+
+    def redraw():
+        slow_redraw()
+        t0 = time.thread_time()
+        while time.thread_time() - t0 < 0.060:  # processor time, as a slow draw spends it
+            pass
+
+    view.redraw = redraw
+    watch = StallWatch(where=lambda: "elevation")
+    watch.start()
+    view.set_data(["A1", "A2"], [[0, 0, 2.5], [6, 0, 2.8]], [[3, 1, 1.0]], [[0.02, 0.03]] * 2, [0.0, 0.1])
+    qtbot.waitUntil(lambda: view.redraws >= 1 and watch.beats > 5, timeout=10_000)
+    watch.stop()
+    view.stop()
+    assert watch.worst_cpu_s > LIMIT_S and watch.slow[0][1] == "elevation", watch.summary()
