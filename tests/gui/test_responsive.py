@@ -78,7 +78,9 @@ def test_the_watch_sees_a_view_that_redraws_too_long(qtbot):
     watch = StallWatch(where=lambda: "elevation")
     watch.start()
     view.set_data(["A1", "A2"], [[0, 0, 2.5], [6, 0, 2.8]], [[3, 1, 1.0]], [[0.02, 0.03]] * 2, [0.0, 0.1])
-    qtbot.waitUntil(lambda: view.redraws >= 1 and watch.beats > 5, timeout=10_000)
+    qtbot.waitUntil(lambda: view.redraws >= 1, timeout=10_000)
+    beats = watch.beats
+    qtbot.waitUntil(lambda: watch.beats > beats, timeout=10_000)  # a beat after the redraw
     watch.stop()
     view.stop()
     assert watch.worst_cpu_s > LIMIT_S and watch.slow[0][1] == "elevation", watch.summary()
