@@ -16,8 +16,9 @@ import time
 
 from PySide6.QtCore import QTimer
 
-#: After a heavy step's pass, the others wait this long [s].
-GAP_S = 0.015
+#: After a heavy step's pass, the others wait this long [s]: well over the 10 ms watch beat
+#: even when a loaded machine runs the GUI thread late.
+GAP_S = 0.025
 #: A waiting view that has not asked again for this long [s] loses its place; a step whose
 #: pass never ended (no event loop) is taken as over after it too.
 STALE_S = 0.5
