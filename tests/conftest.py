@@ -44,3 +44,23 @@ def _qt_objects_die_in_their_test(request):
     import gc
 
     gc.collect()  # no forced deletion of Qt objects here: module-scoped wizards live on
+
+
+@pytest.fixture(scope="session")
+def demo_commission(tmp_path_factory):
+    """One ``uwbc commission`` of the demo site with its survey (options DEMO_FAST), shared.
+
+    Several modules only inspect what this run wrote (the files, the database, the journal):
+    it runs once per test session. {"out", "db", "proc"}; a test that writes into the
+    database takes a copy (tests.helpers.copy_db) or is the last to read it.
+    """
+    from app.resources import DEMO_SITE, DEMO_SURVEY
+    from tests.helpers import DEMO_FAST, run_uwbc
+
+    tmp = tmp_path_factory.mktemp("commission")
+    out, db = tmp / "out", tmp / "calibration.db"
+    proc = run_uwbc("commission", "--simulate", DEMO_SITE, "--survey", DEMO_SURVEY, "-o", out,
+                    "--db", db, *DEMO_FAST, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return {"out": out, "db": db, "proc": proc}
+

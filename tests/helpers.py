@@ -9,6 +9,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
+#: ``uwbc commission`` options of the end-to-end runs on the demo site: the device seconds a
+#: stop and a pair take are shortened, the accuracy the tests ask for is not.
+DEMO_FAST = ("--speed", "1.5", "--stop-seconds", "1.5", "--pair-exchanges", "40")
+
 
 def run_uwbc(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
     """``python -m app ARGS`` with this checkout first on the path; text output captured."""
@@ -41,3 +45,14 @@ def one_line_error(err: str) -> bool:
     """True when ``err`` is exactly one non-empty line (the promised form of an exit-2 message)."""
     text = err.strip("\n")
     return bool(text) and "\n" not in text and "\r" not in text and "Traceback" not in text
+
+
+def copy_db(src: Path, dst: Path) -> Path:
+    """A consistent copy of the SQLite database ``src`` at ``dst`` (the backup API)."""
+    import sqlite3
+
+    with sqlite3.connect(src) as a, sqlite3.connect(dst) as b:
+        a.backup(b)
+    a.close()
+    b.close()
+    return dst

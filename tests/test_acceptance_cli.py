@@ -61,9 +61,10 @@ def test_swapped_rows_exit_1_naming_both(tmp_path):
         rows[1][1:4], rows[3][1:4] = rows[3][1:4], rows[1][1:4]
 
     out = tmp_path / "out"
+    # four tag stops: rows swapped by metres show just as well as with all ten
     proc = run_uwbc("commission", "--simulate", DEMO_SITE, "--survey",
                     _survey(tmp_path / "s.csv", swap), "-o", out, "--db", tmp_path / "db",
-                    *FAST, timeout=240)
+                    *FAST, "--stops", "1-4", timeout=240)
     assert proc.returncode == 1, proc.stderr[-2000:]
     last = proc.stderr.strip().splitlines()[-1]
     assert "rows 1 (A1) and 3 (A3) look swapped" in last

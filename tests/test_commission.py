@@ -18,9 +18,9 @@ from app.core.constants import SPEED_OF_LIGHT_AIR_M_S
 from app.core.defaults import default_bias
 from app.core.site import load_site
 from app.resources import DEMO_SITE, DEMO_SURVEY
-from tests.helpers import run_uwbc
+from tests.helpers import DEMO_FAST, copy_db, run_uwbc
 
-FAST = ("--speed", "1.5", "--stop-seconds", "1.5", "--pair-exchanges", "40")
+FAST = DEMO_FAST  # the shared run's options (tests/conftest.py: demo_commission)
 FILES = ("result.json", "anchors.csv", "anchors.json", "anchors.yaml", "heatmap.csv",
          "heatmap.png", "ranges.csv", "device_calibration.csv", "pairs.csv")
 #: chi-square quantile for 3 degrees of freedom at 99.73 % (the "3-sigma" ellipsoid).
@@ -28,13 +28,10 @@ CHI2_3_3SIGMA = 14.16
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("commission")
-    out, db = tmp / "out", tmp / "calibration.db"
-    proc = run_uwbc("commission", "--simulate", DEMO_SITE, "--survey", DEMO_SURVEY, "-o", out,
-                    "--db", db, *FAST, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return {"out": out, "db": db, "proc": proc, "site": load_site(DEMO_SITE),
+def run(demo_commission):
+    """The shared demo run (tests/conftest.py: demo_commission, options FAST)."""
+    out = demo_commission["out"]
+    return {**demo_commission, "site": load_site(DEMO_SITE),
             "result": json.loads((out / "result.json").read_text())}
 
 
@@ -165,8 +162,9 @@ def test_known_devices_skip_calibration_and_the_quality_check_fails_after_writin
     configuration, so no pair is recorded (and it says so); --max-sigma3 below what the
     site can reach exits 1 with the files written."""
     out = tmp_path / "again"
+    db = copy_db(run["db"], tmp_path / "calibration.db")  # the shared run's database stays as it was
     proc = run_uwbc("commission", "--simulate", DEMO_SITE, "--survey", DEMO_SURVEY, "-o", out,
-                    "--db", run["db"], *FAST, "--stops", "1-4", "--max-sigma3", "0.001",
+                    "--db", db, *FAST, "--stops", "1-4", "--max-sigma3", "0.001",
                     timeout=240)
     assert proc.returncode == 1, proc.stderr[-2000:]
     assert "not calibrated again" in proc.stderr

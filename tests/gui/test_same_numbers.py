@@ -22,19 +22,16 @@ from app.store import CalibrationStore
 from app.workflow.collect import Collector
 from app.workflow.steps import RunProgress, SolveStep, StepContext
 from app.workflow.survey import check_file
-from tests.helpers import run_uwbc
-from tests.workflow.resumehelp import FAST
+from tests.helpers import copy_db
 
 CHI2_3_3SIGMA = 14.16
 
 
 @pytest.fixture(scope="module")
-def journal(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("journal")
-    db = tmp / "db.sqlite"
-    proc = run_uwbc("commission", "--simulate", DEMO_SITE, "--survey", DEMO_SURVEY, "-o",
-                    tmp / "out", "--db", db, *FAST, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+def journal(demo_commission, tmp_path_factory):
+    """The journal of the shared demo run (tests/conftest.py: demo_commission), in a copy of
+    its database."""
+    db = copy_db(demo_commission["db"], tmp_path_factory.mktemp("journal") / "db.sqlite")
     store = CalibrationStore(db)
     run_id = store._conn().execute("SELECT id FROM commission_runs").fetchone()[0]
     prog = RunProgress(store, run_id)

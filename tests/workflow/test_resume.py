@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -27,10 +28,34 @@ PAIRS = 15   # the demo hall's plan: a triangle and two partners for each furthe
 STOPS = 10
 
 
+@pytest.fixture(scope="module")
+def killed_at_20(tmp_path_factory):
+    """A run killed at 20 %, kept as the kill left it: restore() puts that state back.
+
+    The interrupted run is known by its output folder, so the state goes back to the same
+    paths each time (the files byte for byte, the database's journal included); two tests
+    start from it, each as if it had killed the run itself.
+    """
+    tmp = tmp_path_factory.mktemp("killed20")
+    here, kept = tmp / "run", tmp / "kept"
+    first, _ = run_killed_at(here / "out", here / "calibration.db", 20)
+    shutil.copytree(here, kept, symlinks=True)
+
+    def restore():
+        shutil.rmtree(here)
+        shutil.copytree(kept, here, symlinks=True)
+        return here / "out", here / "calibration.db", first
+
+    return restore
+
+
 @pytest.mark.parametrize("percent", [20, 50, 80])
-def test_killed_run_resumes_without_recording_twice(tmp_path, percent):
-    out, db = tmp_path / "out", tmp_path / "calibration.db"
-    first, _ = run_killed_at(out, db, percent)
+def test_killed_run_resumes_without_recording_twice(request, tmp_path, percent):
+    if percent == 20:
+        out, db, first = request.getfixturevalue("killed_at_20")()
+    else:
+        out, db = tmp_path / "out", tmp_path / "calibration.db"
+        first, _ = run_killed_at(out, db, percent)
     assert not (out / "result.json").exists()
     had_pairs, had_stops = stored(db, "commission")
     assert had_pairs == recorded(first)[0]  # headless, a pair is said once it is stored
@@ -72,10 +97,11 @@ def _check_quality(site, doc) -> None:
     assert free == 4
 
 
-def test_restart_starts_again(tmp_path):
+def test_restart_starts_again(killed_at_20):
     """--restart ignores the interrupted run: every pair is recorded again."""
-    out, db = tmp_path / "out", tmp_path / "calibration.db"
-    run_killed_at(out, db, 20)
+    out, db, _ = killed_at_20()
+    with CalibrationStore(db) as store:
+        assert store.open_runs("commission")  # there is an interrupted run to ignore
     proc, _ = run_to_end(out, db, "--restart", "--recalibrate", "--stops", "1-4")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "resuming" not in proc.stderr
