@@ -48,19 +48,21 @@ def _qt_objects_die_in_their_test(request):
 
 @pytest.fixture(scope="session")
 def demo_commission(tmp_path_factory):
-    """One ``uwbc commission`` of the demo site with its survey (options DEMO_FAST), shared.
+    """One ``uwbc commission`` of the demo site with its survey, shared by the test session.
 
-    Several modules only inspect what this run wrote (the files, the database, the journal):
-    it runs once per test session. {"out", "db", "proc"}; a test that writes into the
-    database takes a copy (tests.helpers.copy_db) or is the last to read it.
+    Options DEMO_FAST, the tag also put on the verification points (DEMO_POINTS) after the
+    solve, a technician named for the report. Several modules only inspect what this run
+    wrote (files, database, journal): it runs once. {"out", "db", "proc", "points"}; a test
+    that writes into the database takes a copy (tests.helpers.copy_db).
     """
     from app.resources import DEMO_SITE, DEMO_SURVEY
-    from tests.helpers import DEMO_FAST, run_uwbc
+    from tests.helpers import DEMO_FAST, run_uwbc, write_points
 
     tmp = tmp_path_factory.mktemp("commission")
     out, db = tmp / "out", tmp / "calibration.db"
+    points = write_points(tmp / "points.csv")
     proc = run_uwbc("commission", "--simulate", DEMO_SITE, "--survey", DEMO_SURVEY, "-o", out,
-                    "--db", db, *DEMO_FAST, timeout=240)
+                    "--db", db, "--verify", points, "--technician", "R. Installer", *DEMO_FAST,
+                    timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return {"out": out, "db": db, "proc": proc}
-
+    return {"out": out, "db": db, "proc": proc, "points": points}

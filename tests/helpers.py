@@ -12,6 +12,12 @@ ROOT = Path(__file__).resolve().parent.parent
 #: ``uwbc commission`` options of the end-to-end runs on the demo site: the device seconds a
 #: stop and a pair take are shortened, the accuracy the tests ask for is not.
 DEMO_FAST = ("--speed", "1.5", "--stop-seconds", "1.5", "--pair-exchanges", "40")
+#: Verification points on the demo hall's floor (id, x, y, z [m]), where the tag is put after
+#: the solve (``uwbc commission --verify``).
+DEMO_POINTS = [("P1", 2.0, 2.0, 1.0), ("P2", 10.0, 7.5, 1.2), ("P3", 18.0, 2.0, 1.0),
+               ("P4", 18.5, 13.0, 1.1), ("P5", 2.0, 13.0, 1.0), ("P6", 10.0, 1.5, 1.3),
+               ("P7", 15.0, 8.0, 0.8), ("P8", 5.0, 10.0, 1.5), ("P9", 18.5, 1.2, 1.0),
+               ("P10", 12.0, 12.0, 1.2)]
 
 
 def run_uwbc(*args: str, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
@@ -56,3 +62,14 @@ def copy_db(src: Path, dst: Path) -> Path:
     a.close()
     b.close()
     return dst
+
+
+def write_points(path: Path, points=DEMO_POINTS) -> Path:
+    """A verification points CSV (id,x,y,z) at ``path``."""
+    import csv
+
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["id", "x", "y", "z"])
+        w.writerows(points)
+    return path

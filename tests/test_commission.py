@@ -29,7 +29,8 @@ CHI2_3_3SIGMA = 14.16
 
 @pytest.fixture(scope="module")
 def run(demo_commission):
-    """The shared demo run (tests/conftest.py: demo_commission, options FAST)."""
+    """The shared demo run (tests/conftest.py: demo_commission: options FAST, with
+    verification points after the solve)."""
     out = demo_commission["out"]
     return {**demo_commission, "site": load_site(DEMO_SITE),
             "result": json.loads((out / "result.json").read_text())}

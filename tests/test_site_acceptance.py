@@ -18,13 +18,10 @@ import pytest
 
 from app.core.site import load_site, site_to_json
 from app.resources import DEMO_SITE, DEMO_SURVEY
-from tests.helpers import run_uwbc
+from tests.helpers import DEMO_FAST, DEMO_POINTS, copy_db, run_uwbc, write_points
 
-FAST = ("--speed", "1.5", "--stop-seconds", "1.5", "--pair-exchanges", "40")
-POINTS = [("P1", 2.0, 2.0, 1.0), ("P2", 10.0, 7.5, 1.2), ("P3", 18.0, 2.0, 1.0),
-          ("P4", 18.5, 13.0, 1.1), ("P5", 2.0, 13.0, 1.0), ("P6", 10.0, 1.5, 1.3),
-          ("P7", 15.0, 8.0, 0.8), ("P8", 5.0, 10.0, 1.5), ("P9", 18.5, 1.2, 1.0),
-          ("P10", 12.0, 12.0, 1.2)]
+FAST = DEMO_FAST
+POINTS = DEMO_POINTS
 
 
 def _rows(path):
@@ -33,22 +30,18 @@ def _rows(path):
 
 
 def _points(path):
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["id", "x", "y", "z"])
-        w.writerows(POINTS)
-    return path
+    return write_points(path, POINTS)
 
 
 @pytest.fixture(scope="module")
-def site(tmp_path_factory):
+def site(demo_commission, tmp_path_factory):
+    """The shared demo run (tests/conftest.py: demo_commission: the survey, the verification
+    points POINTS, a technician), with this module's own copy of its database (the later
+    commissioning and the revisits write into it)."""
     tmp = tmp_path_factory.mktemp("accepted")
-    out, db = tmp / "out", tmp / "db.sqlite"
-    proc = run_uwbc("commission", "--simulate", DEMO_SITE, "--survey", DEMO_SURVEY, "-o", out,
-                    "--db", db, "--verify", _points(tmp / "points.csv"), "--technician",
-                    "R. Installer", *FAST, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return {"tmp": tmp, "out": out, "db": db, "proc": proc, "site": load_site(DEMO_SITE)}
+    db = copy_db(demo_commission["db"], tmp / "db.sqlite")
+    return {"tmp": tmp, "out": demo_commission["out"], "db": db, "proc": demo_commission["proc"],
+            "site": load_site(DEMO_SITE)}
 
 
 def test_verification_points_lie_within_their_predicted_3_sigma(site):
