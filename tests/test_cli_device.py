@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from app.core import twr
+from app.core.ranging import twr
 
 from tests.fixtures import synth
-from app.core.constants import TICK_S
-from app.core.timestamps import low_bits
+from app.core.ranging.constants import TICK_S
+from app.core.ranging.timestamps import low_bits
 from tests.helpers import run_uwbc
 
 STAMPS = ("poll_tx", "poll_rx", "resp_tx", "resp_rx", "final_tx", "final_rx")

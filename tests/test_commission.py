@@ -1,7 +1,7 @@
 """``uwbc commission`` end to end on the demo site, checked against the site's ground truth.
 
 The simulator serves the devices on pseudo-terminals; the command talks to them through the
-real serial stack. Truth comes from the site file (``app.core.site.load_site`` fills in the
+real serial stack. Truth comes from the site file (``app.core.site.layout.load_site`` fills in the
 drawn properties from the seed) and the paper's formulas, never from the estimates.
 """
 
@@ -14,9 +14,9 @@ import math
 import numpy as np
 import pytest
 
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S
-from app.core.defaults import default_bias
-from app.core.site import load_site
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S
+from app.core.ranging.defaults import default_bias
+from app.core.site.layout import load_site
 from app.resources import DEMO_SITE, DEMO_SURVEY
 from tests.helpers import run_uwbc
 

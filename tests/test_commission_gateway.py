@@ -13,9 +13,9 @@ import math
 import numpy as np
 import pytest
 
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S
-from app.core.defaults import default_bias
-from app.core.site import load_site
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S
+from app.core.ranging.defaults import default_bias
+from app.core.site.layout import load_site
 from app.resources import RESOURCES
 from tests.helpers import run_uwbc
 
@@ -129,7 +129,7 @@ def test_a_site_with_two_anchors_and_a_listener_on_usb(tmp_path):
     """Eight of ten anchors and the tag radio-only, two anchors and a listener on USB (another
     hall than the shipped one): the USB anchors range by command, the others are switched on
     and off by the technician; the same quality and every radio-only device written."""
-    from app.core.site import site_to_json
+    from app.core.site.layout import site_to_json
     from tests.link.simhelp import installation_site
 
     site = installation_site(11)

@@ -14,7 +14,8 @@ def test_import_contracts_hold(tmp_path):
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "Contracts: 4 kept, 0 broken" in proc.stdout
+    assert "Contracts: 5 kept, 0 broken" in proc.stdout
+    assert "core packages: site > uncertainty > topology > ranging > files KEPT" in proc.stdout
     assert "the layers: commands over gui over workflow over link | store over core KEPT" in proc.stdout
 
 
@@ -54,3 +55,19 @@ def test_the_layers_contract_detects_an_upward_import(tmp_path):
     proc = subprocess.run([str(exe), "--config", str(cfg), "--no-cache"], cwd=tmp_path,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "app.workflow.steps -> app.gui" in proc.stdout, proc.stdout
+
+
+def test_the_architecture_page_names_only_files_that_exist():
+    """docs/architecture.md's pictures and tables point at real modules and folders."""
+    import re
+
+    text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    paths = set(re.findall(r"\b(app/[\w/]+(?:\.py)?)", text))
+    assert len(paths) > 25
+    missing = sorted(p for p in paths if not (ROOT / p).exists())
+    assert not missing, missing
+    # every package of the core is in the layer picture
+    core = sorted(d.name for d in (ROOT / "app" / "core").iterdir()
+                  if d.is_dir() and (d / "__init__.py").exists())
+    assert core == ["files", "ranging", "site", "topology", "uncertainty"]
+    assert all(f"     {name}/" in text for name in core)

@@ -16,7 +16,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from app.core.site import load_site, site_to_json
+from app.core.site.layout import load_site, site_to_json
 from app.resources import DEMO_SITE, DEMO_SURVEY
 from tests.helpers import run_uwbc
 
@@ -170,7 +170,7 @@ def test_revisit_of_an_intact_site_exits_0(site, tmp_path):
 
 def test_the_wizard_revisit_names_the_moved_anchor(site, tmp_path, qtbot):
     from app.gui.app import build_wizard, make_app
-    from app.core.flow import PageId
+    from app.core.site.flow import PageId
 
     make_app()
     moved_site = _site_file(tmp_path / "site.json", 5, ("A3", (0.0, -0.4, 0.0)))

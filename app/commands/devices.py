@@ -7,7 +7,7 @@ import csv
 import sys
 from pathlib import Path
 
-from app.core.outputs import check_output, csv_row
+from app.core.files.outputs import check_output, csv_row
 from app.store import CalibrationStore, default_db_path
 from app.store.listing import COLUMNS, DeviceRow, device_table
 from app.store.opening import writable

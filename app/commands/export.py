@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.core.outputs import check_output
-from app.core.topology_io import read_result
+from app.core.files.outputs import check_output
+from app.core.topology.result_json import read_result
 from app.errors import InputError
 from app.workflow import solver
 

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from app.commands.solve import positive_m
-from app.core.heatmap import anchor_ellipsoids, heatmap_grid
-from app.core.tables import format_float, write_csv
-from app.core.topology_io import read_result
+from app.core.uncertainty.heatmap import anchor_ellipsoids, heatmap_grid
+from app.core.files.tables import format_float, write_csv
+from app.core.topology.result_json import read_result
 from app.errors import InputError
 
 

@@ -8,15 +8,15 @@ import math
 
 import numpy as np
 
-from app.core.constants import DEFAULT_ANTENNA_DELAY_TICKS, SPEED_OF_LIGHT_AIR_M_S
-from app.core.defaults import BiasCoefficients, default_bias
-from app.core.checks import MAX_RSSI_DBM, MIN_RSSI_DBM
-from app.core.hwdelay import (ANTENNA_DELAY_SPLITS, antenna_delay_ticks, check_pair_row,
+from app.core.ranging.constants import DEFAULT_ANTENNA_DELAY_TICKS, SPEED_OF_LIGHT_AIR_M_S
+from app.core.ranging.defaults import BiasCoefficients, default_bias
+from app.core.files.checks import MAX_RSSI_DBM, MIN_RSSI_DBM
+from app.core.ranging.hwdelay import (ANTENNA_DELAY_SPLITS, antenna_delay_ticks, check_pair_row,
                               check_register, estimate_delays)
-from app.core.ids import check_id
-from app.core.power import check_linear_regime
-from app.core.tables import Column, format_float, read_csv, write_csv
-from app.core.textfiles import read_json
+from app.core.files.ids import check_id
+from app.core.ranging.power import check_linear_regime
+from app.core.files.tables import Column, format_float, read_csv, write_csv
+from app.core.files.textfiles import read_json
 from app.errors import InputError, QualityError
 
 log = logging.getLogger(__name__)

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from app.core.tables import format_float, write_csv
+from app.core.files.tables import format_float, write_csv
 from app.errors import InputError, LinkError
 from app.link.pans import MAX_DISTANCE_M, LecLine, PansSession, open_port
 

@@ -88,7 +88,7 @@ def _gateway_mode(rec, infos: dict, wanted: list[str]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.core.outputs import check_output
+    from app.core.files.outputs import check_output
     from app.errors import InputError
     from app.link.discovery import candidate_ports, read_ports_file
     from app.link.recorder import CsvSpool, Progress, Recorder

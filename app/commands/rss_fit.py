@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.bias import LOSSES, fit_bias
-from app.core.checks import MAX_RSSI_DBM, MIN_RSSI_DBM
-from app.core.defaults import default_bias
-from app.core.hwdelay import check_pair_row
-from app.core.outputs import write_text
-from app.core.tables import Column, format_float, read_csv, write_csv
+from app.core.ranging.bias import LOSSES, fit_bias
+from app.core.files.checks import MAX_RSSI_DBM, MIN_RSSI_DBM
+from app.core.ranging.defaults import default_bias
+from app.core.ranging.hwdelay import check_pair_row
+from app.core.files.outputs import write_text
+from app.core.files.tables import Column, format_float, read_csv, write_csv
 from app.errors import InputError, QualityError
 
 log = logging.getLogger(__name__)

@@ -12,8 +12,8 @@ import tempfile
 import threading
 from pathlib import Path
 
-from app.core.outputs import write_text
-from app.core.site import load_site
+from app.core.files.outputs import write_text
+from app.core.site.layout import load_site
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ from app.errors import InputError, QualityError
 
 log = logging.getLogger(__name__)
 
-#: ids matching this are tag stops (app.core.ranging_data.DEFAULT_TAGS_GLOB; kept here so
+#: ids matching this are tag stops (app.core.topology.data.DEFAULT_TAGS_GLOB; kept here so
 #: that building the command line does not import numpy and the solver)
 DEFAULT_TAGS_GLOB = "T*"
 
@@ -97,10 +97,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from app.core.ranging_data import read_ranges, read_survey
-    from app.core.topology import SolveOptions, solve_topology
-    from app.core.outputs import check_output
-    from app.core.topology_io import result_to_dict, write_json
+    from app.core.topology.data import read_ranges, read_survey
+    from app.core.topology.pipeline import SolveOptions, solve_topology
+    from app.core.files.outputs import check_output
+    from app.core.topology.result_json import result_to_dict, write_json
     from app.errors import InputError
     from app.workflow.accept import summary
     from app.workflow.survey import check_file
@@ -149,10 +149,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _acceptance(data, survey, opts, res):
-    """The survey judged against the ranges alone (app.core.acceptance); None when the
+    """The survey judged against the ranges alone (app.core.site.acceptance); None when the
     ranges alone do not determine the anchors (then only the aligned solve's checks)."""
-    from app.core.acceptance import assess
-    from app.core.topology import solve_topology
+    from app.core.site.acceptance import assess
+    from app.core.topology.pipeline import solve_topology
     from app.errors import CalibrationError
 
     try:

@@ -7,12 +7,12 @@ import logging
 
 import numpy as np
 
-from app.core.clock import RATIO_MODES, successive_ratio
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S
-from app.core.exchange import TIMESTAMP_FIELDS
-from app.core.tables import Column, read_csv, write_csv
-from app.core.timestamps import choose_counter_bits, out_of_range
-from app.core.twr import ranges_from_stamps
+from app.core.ranging.clock import RATIO_MODES, successive_ratio
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S
+from app.core.ranging.exchange import TIMESTAMP_FIELDS
+from app.core.files.tables import Column, read_csv, write_csv
+from app.core.ranging.timestamps import choose_counter_bits, out_of_range
+from app.core.ranging.twr import ranges_from_stamps
 from app.errors import InputError
 
 log = logging.getLogger(__name__)

@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.stop_seconds > 0:
         raise InputError(f"--stop-seconds {args.stop_seconds:g}: expected a positive duration")
     if args.simulate:
-        from app.core.site import load_site
+        from app.core.site.layout import load_site
 
         load_site(args.simulate)  # a bad site is one line, before any window opens
     headless = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))

@@ -17,7 +17,7 @@ from pathlib import Path
 from PySide6.QtCore import QObject, QTimer
 from PySide6.QtWidgets import QApplication
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.resources import RESOURCES
 
 log = logging.getLogger(__name__)

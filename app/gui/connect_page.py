@@ -7,7 +7,7 @@ from PySide6.QtGui import QColor
 from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QLineEdit,
                                QPushButton, QTableWidget, QTableWidgetItem)
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.errors import InputError
 from app.gui.widgets import FlowPage
 from app.link.discovery import candidate_ports
@@ -173,7 +173,7 @@ class ConnectPage(FlowPage):
     def verdict_now(self):
         v = super().verdict_now()
         if self.errors and not self.ctx.session.devices:
-            from app.core.flow import Verdict
+            from app.core.site.flow import Verdict
 
             return Verdict(False, tuple(self.errors[-3:]), v.warnings)
         return v

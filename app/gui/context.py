@@ -2,7 +2,7 @@
 
 :class:`Commissioning` lives in the GUI thread. It owns the simulator (when simulating),
 the :class:`app.gui.workers.LinkHub`, the background runners and the calibration database,
-and keeps the :class:`app.core.flow.Session` the flow rules read. Exchanges from the link
+and keeps the :class:`app.core.site.flow.Session` the flow rules read. Exchanges from the link
 workers go into the current phase's :class:`app.workflow.collect.Collector`; pages read
 snapshots of it from their timers, never once per message.
 
@@ -19,8 +19,8 @@ from pathlib import Path
 
 from PySide6.QtCore import QObject, Signal
 
-from app.core.flow import Flow, Session
-from app.core.site import Site, load_site
+from app.core.site.flow import Flow, Session
+from app.core.site.layout import Site, load_site
 from app.gui.background import BackgroundRunner
 from app.gui.workers import LinkHub
 from app.workflow import devicecal as dc
@@ -95,7 +95,7 @@ class Commissioning(QObject):
         self.session_id: int | None = None
         #: Verification points measured on the verify page (app.workflow.verify.PointCheck).
         self.verification: list | None = None
-        #: A placed floor plan (app.core.floorplan.FloorPlan) and its image, for the report.
+        #: A placed floor plan (app.core.site.floorplan.FloorPlan) and its image, for the report.
         self.floor_plan = None
         self.floor_plan_path: str | None = None
         self.topology: SolveOutcome | None = None

@@ -16,7 +16,7 @@ import time
 from PySide6.QtWidgets import (QAbstractItemView, QCheckBox, QDoubleSpinBox, QHBoxLayout,
                                QHeaderView, QLabel, QPushButton, QTableWidget, QTableWidgetItem)
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.gui.stepdriver import StepRunner
 from app.gui.widgets import FlowPage, ProgressRow
 from app.workflow.steps import DeviceCalStep

@@ -14,7 +14,7 @@ from PySide6.QtCore import Qt
 from PySide6.QtWidgets import (QCheckBox, QFileDialog, QGridLayout, QHBoxLayout, QLabel,
                                QLineEdit, QPushButton)
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.gui.heatmap_image import render_png
 from app.gui.report import export_extras
 from app.gui.stepdriver import StepRunner

@@ -1,4 +1,4 @@
-"""The floor plan under a plot in the site's frame (app.core.floorplan placement)."""
+"""The floor plan under a plot in the site's frame (app.core.site.floorplan placement)."""
 
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ from PySide6.QtCore import QBuffer, QByteArray, QIODevice, QPointF, QRectF, Qt
 from PySide6.QtGui import (QBrush, QColor, QFont, QGuiApplication, QImage, QPainter, QPen,
                            QTransform)
 
-from app.core.outputs import check_output, write_bytes
+from app.core.files.outputs import check_output, write_bytes
 from app.errors import InputError
 
 # viridis at 9 points (perceptually uniform, readable for colour-blind users)
@@ -72,8 +72,8 @@ def _draw_plan(p: QPainter, plan, clip: QRectF, left, top, x0, y1, scale) -> Non
 
 def render_png(path, grid, ellipses, relative: bool = False, width_px: int = 1100,
                plan=None) -> None:
-    """Draw ``grid`` (app.core.heatmap.HeatmapGrid) and anchor ``ellipses`` into ``path``;
-    ``plan`` (app.core.floorplan.FloorPlan) is drawn under a translucent map."""
+    """Draw ``grid`` (app.core.uncertainty.heatmap.HeatmapGrid) and anchor ``ellipses`` into ``path``;
+    ``plan`` (app.core.site.floorplan.FloorPlan) is drawn under a translucent map."""
     _ensure_app()
     s3 = grid.sigma3_m
     ny, nx = s3.shape

@@ -55,7 +55,7 @@ class HeatmapView(QWidget):
     """Heatmap with anchors, ellipses and a colour bar (see module docstring)."""
 
     def set_floor_plan(self, plan) -> None:
-        """Show a placed floor plan (app.core.floorplan) under a translucent map."""
+        """Show a placed floor plan (app.core.site.floorplan) under a translucent map."""
         from app.gui.floorplan_view import plan_item
 
         if self.floor_plan is not None:

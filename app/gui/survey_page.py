@@ -16,7 +16,7 @@ from PySide6.QtGui import QColor
 from PySide6.QtWidgets import (QFileDialog, QHBoxLayout, QHeaderView, QLabel, QPushButton,
                                QTableWidget, QTableWidgetItem)
 
-from app.core.flow import PageId, SurveyStatus
+from app.core.site.flow import PageId, SurveyStatus
 from app.errors import InputError
 from app.gui.widgets import FlowPage
 from app.workflow.survey import COLUMNS, check_table, read_table

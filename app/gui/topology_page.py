@@ -15,7 +15,7 @@ import numpy as np
 from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QPushButton,
                                QTableWidget, QTableWidgetItem, QVBoxLayout)
 
-from app.core.flow import MIN_PARTNERS, MIN_TAG_STOPS, PageId, ResultStatus
+from app.core.site.flow import MIN_PARTNERS, MIN_TAG_STOPS, PageId, ResultStatus
 from app.errors import UwbcError
 from app.gui.stepdriver import StepRunner
 from app.gui.views import FloorPlanView
@@ -127,7 +127,7 @@ class TopologyPage(FlowPage):
         """The floor plan under the relative topology once the survey has aligned the anchors:
         placed through the anchors' aligned and relative positions (the alignment's inverse);
         the note under the view says why it is not shown yet."""
-        from app.core.floorplan import in_frame, rigid_xy
+        from app.core.site.floorplan import in_frame, rigid_xy
 
         ctx = self.ctx
         plan, aligned, rel = ctx.floor_plan, ctx.aligned, ctx.topology

@@ -15,7 +15,7 @@ import numpy as np
 from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QPushButton,
                                QTableWidget, QTableWidgetItem, QVBoxLayout)
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.gui.heatmap_view import HeatmapView
 from app.gui.views import ElevationView
 from app.gui.widgets import FlowPage, ProgressRow
@@ -164,7 +164,7 @@ class UncertaintyPage(FlowPage):
 
     def _failed(self, run_id: int, message: str) -> None:
         if run_id == self.solve_run:
-            from app.core.flow import ResultStatus
+            from app.core.site.flow import ResultStatus
 
             self.ctx.session.result = ResultStatus(False, message, True)
             self.progress.idle(f"solve failed: {message}")

@@ -17,7 +17,7 @@ from PySide6.QtGui import QColor
 from PySide6.QtWidgets import (QAbstractItemView, QCheckBox, QFileDialog, QHBoxLayout,
                                QHeaderView, QLabel, QPushButton, QTableWidget, QTableWidgetItem)
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.errors import UwbcError
 from app.gui.widgets import FlowPage, ProgressRow
 from app.workflow import verify

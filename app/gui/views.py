@@ -194,7 +194,7 @@ class FloorPlanView(_View):
         self.floor_plan = None
 
     def set_floor_plan(self, plan) -> None:
-        """A placed floor plan (app.core.floorplan, in this view's frame) under the graph, or
+        """A placed floor plan (app.core.site.floorplan, in this view's frame) under the graph, or
         None to take it away."""
         from app.gui.floorplan_view import plan_item
 

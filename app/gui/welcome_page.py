@@ -7,7 +7,7 @@ import html
 from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QButtonGroup, QLabel, QRadioButton
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.gui.widgets import FlowPage
 
 STEPS = (

@@ -10,7 +10,7 @@ from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtWidgets import (QHBoxLayout, QLabel, QProgressBar, QPushButton, QSizePolicy,
                                QVBoxLayout, QWidget, QWizardPage)
 
-from app.core.flow import TITLES, PageId, Verdict
+from app.core.site.flow import TITLES, PageId, Verdict
 
 #: Pages re-read the session and their data this often [ms] (not once per message).
 REFRESH_MS = 200

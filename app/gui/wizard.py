@@ -1,4 +1,4 @@
-"""The commissioning wizard: one page per step of :class:`app.core.flow.Flow`.
+"""The commissioning wizard: one page per step of :class:`app.core.site.flow.Flow`.
 
 The window owns a :class:`app.gui.context.Commissioning` (links, simulator, background work,
 database). Closing the window, finishing or cancelling stops every timer, thread, port and
@@ -12,7 +12,7 @@ import logging
 from PySide6.QtCore import QSettings
 from PySide6.QtWidgets import QMessageBox, QWizard
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.gui.connect_page import ConnectPage
 from app.gui.context import Commissioning
 from app.gui.devicecal_page import DeviceCalPage

@@ -11,7 +11,7 @@ import logging
 import random
 import threading
 
-from app.core.site import UwbConfig
+from app.core.site.layout import UwbConfig
 from app.errors import LinkError
 from app.link import protocol as P
 from app.link.reader import PortReader

@@ -12,8 +12,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from app.core.ids import check_id
-from app.core.textfiles import read_text
+from app.core.files.ids import check_id
+from app.core.files.textfiles import read_text
 from app.errors import InputError
 from app.link.transport import is_url
 

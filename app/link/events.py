@@ -5,7 +5,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from app.core.constants import WRAP_40
+from app.core.ranging.constants import WRAP_40
 from app.errors import ProtocolError
 from app.link.wire import (DIAG_SIZE, Message, MsgType, RxDiag, Side, _label, _label_bytes, _register,
                             _size)

@@ -20,7 +20,7 @@ import struct
 from dataclasses import dataclass
 from enum import IntEnum
 
-from app.core.constants import TICK_S, WRAP_40, SPEED_OF_LIGHT_AIR_M_S
+from app.core.ranging.constants import TICK_S, WRAP_40, SPEED_OF_LIGHT_AIR_M_S
 from app.errors import ProtocolError
 from app.link.wire import DIAG_SIZE, Message, MsgType, RxDiag, _label, _label_bytes, _register, _size
 

@@ -21,7 +21,7 @@ from app.link.wire import (_CFG, _REGISTRY, CalibrationRecord, Message, MsgType,
                            _text, _token_only, _unpack_config)
 from app.link.overheard import Identify, Monitor, OtaEntry, OverheardFinal, SetMonitor  # noqa: F401
 from app.link.relay import Position, ReadPosition, Relay, RelayReply, WritePosition  # noqa: F401
-from app.core.site import UwbConfig  # noqa: F401  (re-exported for callers building SetConfig)
+from app.core.site.layout import UwbConfig  # noqa: F401  (re-exported for callers building SetConfig)
 
 GetInfo = _token_only("GetInfo", MsgType.GET_INFO)
 StartRanging = _token_only("StartRanging", MsgType.START_RANGING)

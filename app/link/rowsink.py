@@ -11,7 +11,7 @@ import math
 from collections import deque
 from typing import Callable, Iterable
 
-from app.core.exchange import EXCHANGE_FIELD_NAMES, TIMESTAMP_FIELDS
+from app.core.ranging.exchange import EXCHANGE_FIELD_NAMES, TIMESTAMP_FIELDS
 
 #: Columns of the exchanges CSV written by ``uwbc record``.
 CSV_COLUMNS: tuple[str, ...] = EXCHANGE_FIELD_NAMES + ("side", "slot", "reported_ppm", "over_air",
@@ -142,7 +142,7 @@ def complete(row: dict) -> bool:
 class CsvSpool:
     """Writes exchange rows as they are decided into a temporary ``.OUT.XXXXXX.partial``.
 
-    The file is created by the atomic writer (:class:`app.core.outputs.AtomicFile`: O_EXCL
+    The file is created by the atomic writer (:class:`app.core.files.outputs.AtomicFile`: O_EXCL
     in the target's folder, never through a symlink) and renamed over ``OUT`` by
     :meth:`finish`. Memory stays flat however long the recording; an interrupted recording
     still gets its CSV (finish() is called on interrupt too), and a crash leaves the partial
@@ -152,7 +152,7 @@ class CsvSpool:
     def __init__(self, path, inputs=()) -> None:
         import csv
 
-        from app.core.outputs import AtomicFile
+        from app.core.files.outputs import AtomicFile
 
         self._file = AtomicFile(path, inputs=inputs, what="exchanges CSV", suffix=".partial",
                                 newline="")
@@ -163,7 +163,7 @@ class CsvSpool:
         self.rows = 0
 
     def __call__(self, row: dict) -> None:
-        from app.core.outputs import csv_row
+        from app.core.files.outputs import csv_row
 
         self._writer.writerow(csv_row(csv_cells(row)))
         self.rows += 1

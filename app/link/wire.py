@@ -11,8 +11,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple
 
-from app.core.ids import is_valid_id
-from app.core.site import UwbConfig
+from app.core.files.ids import is_valid_id
+from app.core.site.layout import UwbConfig
 from app.errors import ProtocolError
 from app.link.framing import encode_frame
 

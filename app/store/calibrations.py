@@ -13,7 +13,7 @@ import uuid
 from dataclasses import replace
 from typing import Any, Mapping
 
-from app.core.defaults import band_of
+from app.core.ranging.defaults import band_of
 from app.errors import InputError
 from app.store.base import guarded
 from app.store.values import (BiasCoefficients, BiasRecord, Calibration, ClockOffsetRecord,

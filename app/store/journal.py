@@ -17,7 +17,7 @@ import threading
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
-from app.core.exchange import EXCHANGE_FIELDS, EXCHANGE_FIELD_NAMES
+from app.core.ranging.exchange import EXCHANGE_FIELDS, EXCHANGE_FIELD_NAMES
 from app.errors import InputError, StoreError
 from app.store.opening import connect
 
@@ -197,7 +197,7 @@ class JournalWriter:
 
         Parameters
         ----------
-        rows : dicts keyed by ``app.core.exchange.EXCHANGE_FIELD_NAMES``; missing keys are
+        rows : dicts keyed by ``app.core.ranging.exchange.EXCHANGE_FIELD_NAMES``; missing keys are
             NULL, other keys are kept in the ``extra`` JSON column.
 
         Returns

@@ -18,10 +18,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
-from app.core.checks import shown
-from app.core.ids import check_id
-from app.core.outputs import write_text
-from app.core.textfiles import read_json
+from app.core.files.checks import shown
+from app.core.files.ids import check_id
+from app.core.files.outputs import write_text
+from app.core.files.textfiles import read_json
 from app.errors import InputError
 from app.store.base import guarded
 from app.store.calibrations import (BIAS_COLS, CLOCK_COLS, HW_COLS, MAX_A4_M, MAX_CLOCK_PPM,

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any, Mapping
 
-from app.core.constants import CHANNELS, DATA_RATES_KBPS, PREAMBLES, PRFS_MHZ  # noqa: F401
-from app.core.site import UwbConfig  # noqa: F401  (one radio configuration type)
+from app.core.ranging.constants import CHANNELS, DATA_RATES_KBPS, PREAMBLES, PRFS_MHZ  # noqa: F401
+from app.core.site.layout import UwbConfig  # noqa: F401  (one radio configuration type)
 from app.errors import InputError
 
 ROLES = ("anchor", "tag", "listener")
@@ -199,7 +199,7 @@ class Calibration:
 @dataclass(frozen=True)
 class SessionRecord:
     """A recording or calibration session as the database keeps it (the commissioning's
-    live state is app.core.flow.Session)."""
+    live state is app.core.site.flow.Session)."""
 
     id: int
     uid: str
@@ -238,7 +238,7 @@ class SurveyPoint:
 @dataclass(frozen=True)
 class SiteRecord:
     """A site with its devices and its newest survey, as the database keeps it (the site
-    file is app.core.site.Site)."""
+    file is app.core.site.layout.Site)."""
 
     name: str
     uwb_config: str | None

@@ -1,4 +1,4 @@
-"""The acceptance gate as the commands and the wizard run it (app.core.acceptance).
+"""The acceptance gate as the commands and the wizard run it (app.core.site.acceptance).
 
 :func:`solve_and_accept` solves with the survey and without it (the ranges' own shape), and
 judges the survey against the ranges. A survey so wrong that the aligned solve cannot even
@@ -11,8 +11,8 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from app.core.acceptance import Acceptance, assess
-from app.core.ranging_data import RangeData, Survey
+from app.core.site.acceptance import Acceptance, assess
+from app.core.topology.data import RangeData, Survey
 from app.errors import CalibrationError, QualityError
 from app.workflow import solver
 
@@ -71,7 +71,7 @@ def require(verdict: Acceptance, where: str = "") -> None:
 def final_checks(report, where: str) -> None:
     """``uwbc commission``'s verdict after writing: the survey against the ranges, then the
     share of verification points inside their 3-sigma (QualityError, exit 1)."""
-    from app.core.flow import MIN_VERIFIED_SHARE
+    from app.core.site.flow import MIN_VERIFIED_SHARE
     from app.workflow import verify
 
     require(report.acceptance, where)

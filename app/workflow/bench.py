@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from app.core.site import UwbConfig
+from app.core.site.layout import UwbConfig
 from app.errors import LinkError
 from app.link import protocol as P
 from app.link.reader import PortReader

@@ -18,8 +18,8 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from app.core.exchange import TIMESTAMP_FIELDS
-from app.core.twr import ranges_from_stamps
+from app.core.ranging.exchange import TIMESTAMP_FIELDS
+from app.core.ranging.twr import ranges_from_stamps
 
 _STAMPS = itemgetter(*TIMESTAMP_FIELDS)
 

@@ -4,7 +4,7 @@ Connect (identify every USB device, check them), device calibration (hardware-de
 clock offsets, the shipped bias shape; devices the database knows skip it), topology
 discovery (anchor-to-anchor ranges and the tag at every stop), geometric alignment with the
 survey, the uncertainty map, the exports and the database. The step rules are the same
-:class:`app.core.flow.Flow` the wizard uses, and each step's procedure is the same step
+:class:`app.core.site.flow.Flow` the wizard uses, and each step's procedure is the same step
 controller (app.workflow.steps) the wizard's page renders: this module only drives them.
 
 Every finished pair, tag stop and step is kept in the database (app.workflow.steps.resume):
@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from app.core.flow import MIN_RANGES_PER_LINK, Flow, PageId, Session, Verdict
-from app.core.site import load_site
+from app.core.site.flow import MIN_RANGES_PER_LINK, Flow, PageId, Session, Verdict
+from app.core.site.layout import load_site
 from app.errors import InputError, LinkError, QualityError
 from app.workflow import accept, report, verify
 from app.workflow import devicecal as dc
@@ -84,7 +84,7 @@ class CommissionReport:
     exchanges: int = 0
     lost: int = 0
     warnings: list[str] = field(default_factory=list)
-    #: The survey judged against the ranges (app.core.acceptance.Acceptance).
+    #: The survey judged against the ranges (app.core.site.acceptance.Acceptance).
     acceptance: object = None
     #: Verification points (app.workflow.verify.PointCheck), with --verify.
     verification: list | None = None

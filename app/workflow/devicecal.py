@@ -23,10 +23,10 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from app.core.constants import DEFAULT_ANTENNA_DELAY_TICKS
-from app.core.flow import DeviceCal, DeviceStatus
-from app.core.hwdelay import DelayResult, antenna_delay_ticks, estimate_delays
-from app.core.power import LINEAR_REGIME_MAX_DBM, check_linear_regime
+from app.core.ranging.constants import DEFAULT_ANTENNA_DELAY_TICKS
+from app.core.site.flow import DeviceCal, DeviceStatus
+from app.core.ranging.hwdelay import DelayResult, antenna_delay_ticks, estimate_delays
+from app.core.ranging.power import LINEAR_REGIME_MAX_DBM, check_linear_regime
 from app.errors import CalibrationError
 from app.link import protocol as P
 from app.workflow.collect import Exchanges

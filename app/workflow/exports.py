@@ -16,8 +16,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from app.core.flow import DeviceCal, DeviceStatus
-from app.core.tables import format_float, write_csv
+from app.core.site.flow import DeviceCal, DeviceStatus
+from app.core.files.tables import format_float, write_csv
 from app.workflow import solver
 from app.workflow.ranges import write_pair_ranges_csv
 

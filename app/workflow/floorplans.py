@@ -1,4 +1,4 @@
-"""Floor plans from PNG, JPEG or a PDF page (app.core.floorplan placement).
+"""Floor plans from PNG, JPEG or a PDF page (app.core.site.floorplan placement).
 
 A PDF page is rendered to a PNG by poppler's ``pdftoppm`` (Debian package poppler-utils,
 installed by packaging/system-deps.sh) in a temporary folder removed when the program ends;
@@ -16,7 +16,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from app.core import floorplan
+from app.core.site import floorplan
 from app.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -59,5 +59,5 @@ def pdf_page_png(pdf, page: int = 1, dpi: float = floorplan.DEFAULT_DPI, *,
 
 
 def load_plan(path, anchors: dict | None = None) -> floorplan.FloorPlan:
-    """A placement file read (app.core.floorplan.load), a PDF page rendered for it."""
+    """A placement file read (app.core.site.floorplan.load), a PDF page rendered for it."""
     return floorplan.load(path, anchors, rasterise=pdf_page_png)

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.errors import InputError, LinkError
 from app.link import protocol as P
 from app.workflow import devicecal as dc
@@ -325,7 +325,7 @@ def over_air_targets(result, session, short_addr: dict, on_port: set, radio, sha
 
 def write_over_air_csv(path, results) -> None:
     """over_air.csv: device, ok, rounds, retries, message (one row per device written)."""
-    from app.core.tables import write_csv
+    from app.core.files.tables import write_csv
 
     write_csv(path, ["device", "ok", "rounds", "retries", "message"],
               ([w.id, int(w.ok), w.rounds, w.retries, w.message] for w in results))

@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from app.core import heatmap as hm
-from app.core.flow import MIN_TAG_STOPS
+from app.core.uncertainty import heatmap as hm
+from app.core.site.flow import MIN_TAG_STOPS
 from app.errors import InputError
 
 #: Longest stay at one tag stop [device seconds] (an hour).

@@ -13,10 +13,10 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from app.core.bias import shape_m
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S
-from app.core.flow import MIN_RANGES_PER_LINK, DeviceCal, StopStatus
-from app.core.ranging_data import RangeData
+from app.core.ranging.bias import shape_m
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S
+from app.core.site.flow import MIN_RANGES_PER_LINK, DeviceCal, StopStatus
+from app.core.topology.data import RangeData
 from app.workflow.collect import Exchanges
 
 #: Tag stops are named TAG@K (K from 1); this pattern tells the solver which ids are stops.
@@ -78,7 +78,7 @@ def selection(ex: Exchanges, anchors: Iterable[str], tags: Iterable[str]) -> tup
 
 def topology_ranges(ex: Exchanges, cals: Mapping[str, DeviceCal], shape, anchors: Iterable[str],
                     tags: Iterable[str], source: str = "recorded ranges") -> RangeData:
-    """The solver's input (app.core.ranging_data.RangeData), tag stops named TAG@K."""
+    """The solver's input (app.core.topology.data.RangeData), tag stops named TAG@K."""
     rows, f, t = selection(ex, anchors, tags)
     r = corrected_ranges(ex, cals, shape)[rows]
     ok = np.isfinite(r) & (r > 0)
@@ -125,7 +125,7 @@ def anchor_links(ex: Exchanges, anchors: Iterable[str],
 
 def write_ranges_csv(path, data: RangeData) -> None:
     """The ranges as ``uwbc solve`` reads them: from,to,range_m,rssi_dbm."""
-    from app.core.tables import format_float, write_csv
+    from app.core.files.tables import format_float, write_csv
 
     ids = data.device_ids
     rows = ((ids[i], ids[j], format_float(r, 4), format_float(q, 2))
@@ -221,7 +221,7 @@ def pair_means(data: RangeData, cals: Mapping[str, DeviceCal] | None = None,
 
 def write_pair_ranges_csv(path, data: RangeData, counts=None) -> None:
     """Pair ranges as ``uwbc solve`` reads them: from,to,range_m,std_m,rssi_dbm."""
-    from app.core.tables import format_float, write_csv
+    from app.core.files.tables import format_float, write_csv
 
     ids = data.device_ids
     rows = ((ids[i], ids[j], format_float(r, 4), format_float(s, 5), format_float(q, 2))

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.core.flow import MIN_VERIFIED_SHARE
+from app.core.site.flow import MIN_VERIFIED_SHARE
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The revisit (``uwbc check``): months later, have anchors moved? (app.core.revisit)
+"""The revisit (``uwbc check``): months later, have anchors moved? (app.core.site.revisit)
 
 The simulated site starts, every USB device is identified, the anchors range to each other
 for a while (the tag is not needed), and their ranges, corrected with the calibrations the
@@ -18,9 +18,9 @@ from typing import Callable
 
 import numpy as np
 
-from app.core import revisit as rv
-from app.core.site import load_site
-from app.core.topology_io import read_result, result_to_dict, write_json
+from app.core.site import revisit as rv
+from app.core.site.layout import load_site
+from app.core.topology.result_json import read_result, result_to_dict, write_json
 from app.errors import InputError
 from app.workflow import devicecal as dc
 from app.workflow import ranges as rg

@@ -23,7 +23,7 @@ import threading
 import time
 from pathlib import Path
 
-from app.core.site import Site, load_site
+from app.core.site.layout import Site, load_site
 from app.errors import InputError, LinkError
 from app.link.discovery import read_ports_file
 from app.link.sim.control import SimControl

@@ -18,14 +18,14 @@ from typing import Callable
 
 import numpy as np
 
-from app.core import heatmap as hm
-from app.core.flow import ResultStatus
-from app.core.outputs import write_text
+from app.core.uncertainty import heatmap as hm
+from app.core.site.flow import ResultStatus
+from app.core.files.outputs import write_text
 from app.errors import InputError
-from app.core.ranging_data import RangeData, Survey
-from app.core.tables import format_float, write_csv
-from app.core.topology import SolveOptions, TopologyResult, solve_topology
-from app.core.topology_io import result_to_dict, write_json
+from app.core.topology.data import RangeData, Survey
+from app.core.files.tables import format_float, write_csv
+from app.core.topology.pipeline import SolveOptions, TopologyResult, solve_topology
+from app.core.topology.result_json import result_to_dict, write_json
 
 Progress = Callable[[float, str], None]
 
@@ -38,7 +38,7 @@ def solve(data: RangeData, survey: Survey | None, *, sigma_uwb_m: float | None =
     """Anchor and tag-stop positions with covariances (relative without a survey).
 
     ``tag_height``: (height [m], std [m]) of every tag stop in the survey frame (the tag on
-    a tripod), or None. ``device_offsets``: one range offset per device (app.core.device_offsets)."""
+    a tripod), or None. ``device_offsets``: one range offset per device (app.core.topology.offsets)."""
     opts = SolveOptions(sigma_uwb_m=sigma_uwb_m, sigma_ga_m=sigma_ga_m,
                         device_offsets=device_offsets,
                         **({} if tag_height is None else
@@ -169,7 +169,7 @@ def natural_key(device_id: str):
 def write_anchors_csv(path: Path, result: TopologyResult, *, inputs=()) -> None:
     """``id,x,y,z,sigma_x,sigma_y,sigma_z,sigma_level`` [m] of every anchor, sorted by id;
     the sigmas are 1-sigma (``sigma_level`` says so on every row). ``inputs``: files the
-    output must not be (app.core.outputs)."""
+    output must not be (app.core.files.outputs)."""
     rows = []
     for k in sorted(_anchor_index(result), key=lambda k: natural_key(result.ids[k])):
         s = np.sqrt(np.clip(np.diag(result.marginals_m2[k]), 0, None))

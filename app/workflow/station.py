@@ -1,7 +1,7 @@
 """The laptop's side of the devices: who is on which port, and recording from them.
 
 ``identify`` asks every port who is there (GetInfo over the real serial stack) and turns the
-answers into :class:`app.core.flow.DeviceStatus` values, with what the calibration database
+answers into :class:`app.core.site.flow.DeviceStatus` values, with what the calibration database
 already knows. :class:`Station` records from the ranging devices' ports: every batch goes
 into the session journal (the recorder's job: nothing received is lost when a cable is
 pulled) and the exchanges into a :class:`app.workflow.collect.Collector`.
@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
-from app.core.flow import DeviceStatus
+from app.core.site.flow import DeviceStatus
 from app.errors import LinkError
 from app.link import protocol as P
 from app.link.device import DeviceClient

@@ -17,9 +17,9 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from app.core.acceptance import HEIGHT_RANGE_M, survey_units
-from app.core.flow import MIN_SURVEYED_ANCHORS, SurveyStatus
-from app.core.ranging_data import Survey, read_survey
+from app.core.site.acceptance import HEIGHT_RANGE_M, survey_units
+from app.core.site.flow import MIN_SURVEYED_ANCHORS, SurveyStatus
+from app.core.topology.data import Survey, read_survey
 
 COLUMNS = ("id", "x", "y", "z", "std_m")
 #: |x|, |y| beyond this is not a position in a building [m] (millimetres typed?).
@@ -186,7 +186,7 @@ def _quiet(text: str) -> float:
 
 
 def magnitude_problems(rows: Sequence[Sequence[str]]) -> list[CellProblem]:
-    """A table typed in cm or mm (app.core.acceptance.survey_units), else heights that
+    """A table typed in cm or mm (app.core.site.acceptance.survey_units), else heights that
     are not mounting heights like the others."""
     idx, ids, raw = [], [], []
     for r, row in enumerate(rows):

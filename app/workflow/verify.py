@@ -2,7 +2,7 @@
 
 The technician tape-measures a few points on the floor (``id,x,y,z[,std_m]`` in metres),
 puts the tag on each, and the commissioning locates it from its ranges to the anchors with
-the anchors' own uncertainty (paper eq. 17, app.core.localize). Each point's horizontal
+the anchors' own uncertainty (paper eq. 17, app.core.uncertainty.localize). Each point's horizontal
 error against the tape (the quantity the map shows) is compared with the horizontal
 3-sigma the commissioning predicts there for that measurement (eq. 17's covariance: the
 anchors' uncertainty and the averaged ranges' sigma, plus the tape's own std): pass or
@@ -22,10 +22,10 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from app.core import heatmap as hm
-from app.core.acceptance import survey_units
-from app.core.localize import localize_tag
-from app.core.tables import Column, format_float, read_csv, write_csv
+from app.core.uncertainty import heatmap as hm
+from app.core.site.acceptance import survey_units
+from app.core.uncertainty.localize import localize_tag
+from app.core.files.tables import Column, format_float, read_csv, write_csv
 from app.errors import InputError
 from app.workflow import ranges as rg
 from app.workflow.collect import Collector, Exchanges

@@ -17,10 +17,11 @@ import time
 
 import numpy as np
 
-from app.core import bias, twr
+from app.core.ranging import bias
+from app.core.ranging import twr
 
 from tests.fixtures import synth
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S, TICK_S
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S, TICK_S
 from tests.conftest import shared_dir
 from tests.core import headline
 from tests.core.hanyang_data import load_static

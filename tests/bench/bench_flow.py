@@ -19,9 +19,9 @@ import time
 
 import numpy as np
 
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S, TICK_S, WRAP_40
-from app.core.defaults import default_bias
-from app.core.site import load_site
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S, TICK_S, WRAP_40
+from app.core.ranging.defaults import default_bias
+from app.core.site.layout import load_site
 from app.resources import DEMO_SITE, DEMO_SURVEY
 from app.workflow import ranges as rg
 from app.workflow import solver

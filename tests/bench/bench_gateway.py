@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from app.core.site import UwbConfig
+from app.core.site.layout import UwbConfig
 from tests.bench.bench_link import ROOT, _rss_mb
 
 

@@ -16,7 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from app.core.site import UwbConfig
+from app.core.site.layout import UwbConfig
 from app.link import protocol as P
 from app.link.framing import FrameDecoder
 

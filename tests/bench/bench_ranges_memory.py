@@ -27,8 +27,8 @@ TARGET_RATIO = 3.0
 
 _CHILD = r"""
 import json, resource, sys, time
-from app.core.ranging_data import RANGE_COLUMNS, RangeData, read_ranges
-from app.core.tables import read_csv
+from app.core.topology.data import RANGE_COLUMNS, RangeData, read_ranges
+from app.core.files.tables import read_csv
 
 def whole_text(path):
     t = read_csv(path, RANGE_COLUMNS, what="ranges")

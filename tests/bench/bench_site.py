@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from tests.fixtures import scenarios
-from app.core.topology import SolveOptions
+from app.core.topology.pipeline import SolveOptions
 from tests.bench import system_mc
 
 SEEDS = int(os.environ.get("UWBC_BENCH_SITE_SEEDS", "100"))
@@ -74,8 +74,8 @@ def speed() -> None:
     import json
     import tempfile
 
-    from app.core import topology_io
-    from app.core.topology import solve_topology
+    from app.core.topology import result_json as topology_io
+    from app.core.topology.pipeline import solve_topology
 
     wh = scenarios.warehouse(0, 400)
     rd = wh.ranges

@@ -33,11 +33,11 @@ from pathlib import Path
 import numpy as np
 import scipy.optimize
 
-from app.core import heatmap
+from app.core.uncertainty import heatmap
 
 from tests.fixtures import scenarios
-from app.core.ranging_data import Survey, pair_table
-from app.core.topology import SolveOptions, solve_topology
+from app.core.topology.data import Survey, pair_table
+from app.core.topology.pipeline import SolveOptions, solve_topology
 from tests.bench import lias, system_mc
 from tests.conftest import shared_dir
 
@@ -301,8 +301,8 @@ def _warehouse_fd_final(p, keep, sdev, scoord, sval, x0) -> None:
 
 
 def _warehouse_our_final(wh, fd_args) -> None:
-    """The same final solve with app.core.nls (analytic Jacobian, Schur elimination)."""
-    from app.core import nls
+    """The same final solve with app.core.topology.nls (analytic Jacobian, Schur elimination)."""
+    from app.core.topology import nls
 
     p, keep, sdev, scoord, sval, x0 = fd_args
     rd = wh.ranges

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.core.ranging_data import RangeData, Survey
+from app.core.topology.data import RangeData, Survey
 
 ANCHORS_M = np.array([
     [-3.4203, 3.0053, 1.0442], [0.0016, 3.0110, 1.0446], [3.6056, 2.9795, 1.0463],

@@ -22,12 +22,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.core import covariance as cov
-from app.core import geometry as geo
-from app.core import nls
+from app.core.topology import covariance as cov
+from app.core.topology import geometry as geo
+from app.core.topology import nls
 from tests.fixtures import scenarios
-from app.core.ranging_data import pair_table
-from app.core.topology import SolveOptions, TopologyResult, solve_topology
+from app.core.topology.data import pair_table
+from app.core.topology.pipeline import SolveOptions, TopologyResult, solve_topology
 
 CHI2_3DOF_9 = 0.9707091134651118
 
@@ -159,7 +159,7 @@ class SiteTrial:
 
 def good_links_only(sc: scenarios.Scenario):
     """The scenario's ranges without the rows of links that carry an NLOS excess."""
-    from app.core.ranging_data import RangeData
+    from app.core.topology.data import RangeData
 
     rd = sc.ranges
     ids = rd.device_ids
@@ -221,10 +221,10 @@ def median_ls_reference(sc: scenarios.Scenario) -> np.ndarray:
     """The plain reference of issue 9: one median per link, equal weights, ordinary least
     squares with the survey, no outlier test, from the solver's own mirror-safe start.
     Returns positions (n, 3) in the order of ``sc.ranges.device_ids``."""
-    from app.core import links
-    from app.core import topology_start as ts
-    from app.core.initialise import relative_positions
-    from app.core.topology_checks import prepare
+    from app.core.topology import links
+    from app.core.topology import start as ts
+    from app.core.topology.initialise import relative_positions
+    from app.core.topology.checks import prepare
 
     prep = prepare(sc.ranges, sc.survey, sc.sigma_ga_m)
     prep.links = links.build(prep.data, prep.pairs, None)

@@ -15,10 +15,11 @@ from itertools import combinations
 
 import numpy as np
 
-from app.core import clock, twr
+from app.core.ranging import clock
+from app.core.ranging import twr
 
 from tests.fixtures import synth
-from app.core.devicecal import DeviceCalibration, calibrate_devices
+from app.core.ranging.devicecal import DeviceCalibration, calibrate_devices
 
 NOISE_M = 0.03
 RSSI_NOISE_DB = 0.25

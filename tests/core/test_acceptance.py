@@ -1,4 +1,4 @@
-"""The acceptance gate (app.core.acceptance) on synthetic halls: truth is the hall's layout.
+"""The acceptance gate (app.core.site.acceptance) on synthetic halls: truth is the hall's layout.
 
 A good survey passes; two swapped rows, a one-cell typo and a survey in centimetres are
 named for what they are, on every seed.
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from tests.fixtures import scenarios
-from app.core.acceptance import assess, survey_units
-from app.core.ranging_data import Survey
-from app.core.topology import SolveOptions, solve_topology
+from app.core.site.acceptance import assess, survey_units
+from app.core.topology.data import Survey
+from app.core.topology.pipeline import SolveOptions, solve_topology
 
 SEEDS = range(4)
 #: Ranges per pair: a commissioning averages many (the demo: hundreds per link).

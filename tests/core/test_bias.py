@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from app.core import bias
-from app.core.defaults import BiasCoefficients, default_bias, published_bias_table
+from app.core.ranging import bias
+from app.core.ranging.defaults import BiasCoefficients, default_bias, published_bias_table
 from app.errors import InputError
 from tests.core.hanyang_data import load_static
 

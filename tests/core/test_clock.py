@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from app.core import clock, twr
+from app.core.ranging import clock
+from app.core.ranging import twr
 
 from tests.fixtures import synth
-from app.core.constants import WRAP_40
-from app.core.timestamps import low_bits
+from app.core.ranging.constants import WRAP_40
+from app.core.ranging.timestamps import low_bits
 from app.errors import InputError
 
 

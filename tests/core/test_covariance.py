@@ -4,10 +4,10 @@ the dense J'WJ built from a finite-difference Jacobian of the residual function.
 import numpy as np
 import pytest
 
-from app.core import covariance as cov
-from app.core import nls
+from app.core.topology import covariance as cov
+from app.core.topology import nls
 from tests.fixtures import scenarios
-from app.core.ranging_data import pair_table
+from app.core.topology.data import pair_table
 
 
 def _model(sc, offset=False):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from app.core.defaults import band_of, default_bias, published_bias_table
+from app.core.ranging.defaults import band_of, default_bias, published_bias_table
 from app.errors import InputError
 
 

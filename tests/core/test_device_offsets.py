@@ -1,14 +1,14 @@
-"""Per-device range offsets (app.core.device_offsets) against the simulator's truth."""
+"""Per-device range offsets (app.core.topology.offsets) against the simulator's truth."""
 
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from app.core import device_offsets
+from app.core.topology import offsets as device_offsets
 
 from tests.fixtures import scenarios
-from app.core.topology import SolveOptions, solve_topology
+from app.core.topology.pipeline import SolveOptions, solve_topology
 
 
 def _with_offsets(sc, offsets: dict[str, float]):

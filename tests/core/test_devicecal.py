@@ -3,13 +3,13 @@ mean <= 7 mm and 3-sigma <= 0.10 m (smaller sample than ``make bench``, same tar
 
 import numpy as np
 
-from app.core import twr
+from app.core.ranging import twr
 
 from tests.fixtures import synth
-from app.core.bias import bias_m
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S as C
-from app.core.defaults import BiasCoefficients
-from app.core.devicecal import calibrate_devices
+from app.core.ranging.bias import bias_m
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S as C
+from app.core.ranging.defaults import BiasCoefficients
+from app.core.ranging.devicecal import calibrate_devices
 from tests.core import headline
 
 

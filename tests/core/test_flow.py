@@ -1,4 +1,4 @@
-"""The commissioning's step rules, checked without Qt (app.core.flow)."""
+"""The commissioning's step rules, checked without Qt (app.core.site.flow)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from app.core.acceptance import Acceptance
-from app.core.flow import (MIN_RANGES_PER_LINK, DeviceCal, DeviceStatus, Flow, PageId,
+from app.core.site.acceptance import Acceptance
+from app.core.site.flow import (MIN_RANGES_PER_LINK, DeviceCal, DeviceStatus, Flow, PageId,
                            ResultStatus, Session, StopStatus, SurveyStatus, device_findings)
 
 CFG = "ch5-prf64-p128-6800kbps"

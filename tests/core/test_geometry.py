@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core import geometry as geo
+from app.core.topology import geometry as geo
 
 
 def _rotation(rng):

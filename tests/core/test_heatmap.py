@@ -4,10 +4,11 @@ Carlo of the eq. 17 estimator."""
 import numpy as np
 import pytest
 
-from app.core import heatmap, localize
+from app.core.uncertainty import heatmap
+from app.core.uncertainty import localize
 
 from tests.fixtures import scenarios
-from app.core.topology import SolveOptions, solve_topology
+from app.core.topology.pipeline import SolveOptions, solve_topology
 from app.errors import InputError
 
 

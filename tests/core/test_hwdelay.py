@@ -7,13 +7,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core import hwdelay, twr
+from app.core.ranging import hwdelay
+from app.core.ranging import twr
 
 from tests.fixtures import synth
-from app.core.bias import bias_m
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S as C
-from app.core.constants import TICK_S
-from app.core.defaults import default_bias
+from app.core.ranging.bias import bias_m
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S as C
+from app.core.ranging.constants import TICK_S
+from app.core.ranging.defaults import default_bias
 from app.errors import CalibrationError, InputError
 
 DELAYS = {"A": 0.42, "B": -0.35, "C": 0.81, "D": -0.66, "E": 0.15}

@@ -5,8 +5,8 @@ median bias with a per-device signature, so the bounds are those of biased real 
 import numpy as np
 import pytest
 
-from app.core.ranging_data import Survey
-from app.core.topology import SolveOptions, solve_topology
+from app.core.topology.data import Survey
+from app.core.topology.pipeline import SolveOptions, solve_topology
 from tests.bench import lias
 
 

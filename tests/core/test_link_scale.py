@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from app.core import links
+from app.core.topology import links
 
 
 def _residuals(n: int, nlos_fraction: float, seed: int, b_m: float = 0.05):

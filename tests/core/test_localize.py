@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from app.core import heatmap, localize, tdoa
+from app.core.uncertainty import heatmap
+from app.core.uncertainty import localize
+from app.core.uncertainty import tdoa
 from app.errors import InputError
 
 ANCHORS = np.array([[0.3, 0.4, 2.6], [19.6, 0.5, 2.9], [19.5, 14.6, 2.5], [0.4, 14.5, 3.2],

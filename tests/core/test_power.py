@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from app.core import power
+from app.core.ranging import power
 from app.errors import InputError
 from tests.core.hanyang_data import load_static
 

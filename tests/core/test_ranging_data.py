@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core.ranging_data import Survey, pair_table, parse_ranges, parse_survey, read_ranges
+from app.core.topology.data import Survey, pair_table, parse_ranges, parse_survey, read_ranges
 from app.errors import InputError
 
 GOOD = "from,to,range_m\nA1,A2,5.0\nA1,T1,3.0\nA2,T1,4.0\nA1,A2,5.2\n"

@@ -1,10 +1,10 @@
-"""The moved-anchor test (app.core.revisit) against a synthetic hall's truth."""
+"""The moved-anchor test (app.core.site.revisit) against a synthetic hall's truth."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from app.core import revisit as rv
+from app.core.site import revisit as rv
 from tests.fixtures import scenarios
 
 SIGMA_M = 0.01  # a link's mean range (hundreds of ranges averaged)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from app.core.tables import Column, parse_csv, read_csv, write_csv
+from app.core.files.tables import Column, parse_csv, read_csv, write_csv
 from app.errors import InputError
 
 COLS = [Column("a", "int"), Column("b", "float"), Column("who", "str"),

@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core.constants import TICK_S, WRAP_32, WRAP_40
-from app.core.timestamps import (choose_counter_bits, low_bits, out_of_range, unwrap_intervals,
+from app.core.ranging.constants import TICK_S, WRAP_32, WRAP_40
+from app.core.ranging.timestamps import (choose_counter_bits, low_bits, out_of_range, unwrap_intervals,
                                  wrap_diff)
 from app.errors import InputError
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from tests.fixtures import scenarios
-from app.core.ranging_data import RangeData, Survey
-from app.core.topology import SolveOptions, solve_topology
+from app.core.topology.data import RangeData, Survey
+from app.core.topology.pipeline import SolveOptions, solve_topology
 from app.errors import CalibrationError, InputError
 from tests.bench import system_mc as mc
 

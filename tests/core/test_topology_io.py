@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from tests.fixtures import scenarios
-from app.core.topology import SolveOptions, solve_topology
-from app.core.topology_io import read_result, result_from_dict, result_to_dict, write_result
+from app.core.topology.pipeline import SolveOptions, solve_topology
+from app.core.topology.result_json import read_result, result_from_dict, result_to_dict, write_result
 from app.errors import InputError
 
 
@@ -70,7 +70,7 @@ def test_bad_result_files_are_named_errors(tmp_path, text, msg):
 
 
 def test_json_text_round_trip(result):
-    from app.core.topology_io import result_from_json, result_to_json
+    from app.core.topology.result_json import result_from_json, result_to_json
     back = result_from_json(result_to_json(result))
     assert np.allclose(back.positions_m, result.positions_m, atol=1e-12)
     with pytest.raises(InputError, match="not valid JSON"):

@@ -5,11 +5,11 @@ simulator's truth."""
 import numpy as np
 import pytest
 
-from app.core import links
+from app.core.topology import links
 
 from tests.fixtures import scenarios
-from app.core.ranging_data import RangeData, canonical
-from app.core.topology import SolveOptions, solve_topology
+from app.core.topology.data import RangeData, canonical
+from app.core.topology.pipeline import SolveOptions, solve_topology
 from app.errors import InputError
 from tests.bench import system_mc
 
@@ -127,7 +127,7 @@ def test_many_rejections_warn_with_the_likely_cause():
 def test_outlier_test_quantiles_are_the_chi2_and_normal_ones():
     from scipy import stats
 
-    from app.core import outliers
+    from app.core.topology import outliers
 
     act = np.ones(200, dtype=bool)
     assert outliers._bonferroni(act, 0.05) == pytest.approx(stats.norm.isf(0.05 / 400),

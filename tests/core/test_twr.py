@@ -10,12 +10,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core import clock, twr
+from app.core.ranging import clock
+from app.core.ranging import twr
 
 from tests.fixtures import synth
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S as C
-from app.core.constants import TICK_S, WRAP_40
-from app.core.timestamps import low_bits
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S as C
+from app.core.ranging.constants import TICK_S, WRAP_40
+from app.core.ranging.timestamps import low_bits
 
 QUANT_M = 0.006  # integer timestamps: about one tick (4.7 mm) of range at worst
 

@@ -24,10 +24,11 @@ import csv
 import numpy as np
 import pytest
 
-from app.core import clock, twr
-from app.core.bias import fit_bias
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S as C
-from app.core.constants import TICK_S
+from app.core.ranging import clock
+from app.core.ranging import twr
+from app.core.ranging.bias import fit_bias
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S as C
+from app.core.ranging.constants import TICK_S
 from tests.core.hanyang_data import load_static
 from tests.helpers import run_uwbc
 

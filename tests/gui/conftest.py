@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from app.core.flow import DeviceStatus
+from app.core.site.flow import DeviceStatus
 
 CFG = "ch5-prf64-p128-6800kbps"
 

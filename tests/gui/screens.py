@@ -23,7 +23,7 @@ import numpy as np
 import pyqtgraph as pg
 
 from tests.fixtures import scenarios
-from app.core.flow import DeviceCal, PageId
+from app.core.site.flow import DeviceCal, PageId
 from app.gui.context import SolveOutcome
 from app.workflow import solver
 from tests.gui.readability import (plot_problems, sibling_problems, text_item_problems,
@@ -58,7 +58,7 @@ def hall_outcomes(seed: int = 4):
 
 
 def _devices(sc):
-    from app.core.flow import DeviceStatus
+    from app.core.site.flow import DeviceStatus
 
     cfg = "ch5-prf64-p128-6800kbps"
     anchors = [d for d in sc.ids if d.startswith("A")]

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from tests.fixtures import scenarios
-from app.core.flow import PageId, Verdict
-from app.core.ranging_data import Survey
+from app.core.site.flow import PageId, Verdict
+from app.core.topology.data import Survey
 from app.gui.context import SolveOutcome
 from app.workflow import accept, solver
 

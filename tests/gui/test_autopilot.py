@@ -9,8 +9,8 @@ import json
 import numpy as np
 from PySide6.QtGui import QImage
 
-from app.core.flow import PageId
-from app.core.site import load_site
+from app.core.site.flow import PageId
+from app.core.site.layout import load_site
 from app.resources import DEMO_SITE
 from tests.helpers import run_uwbc
 

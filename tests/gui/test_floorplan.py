@@ -9,7 +9,7 @@ import pytest
 from PySide6.QtCore import QPointF
 from PySide6.QtGui import QColor, QImage
 
-from app.core import floorplan
+from app.core.site import floorplan
 
 from tests.fixtures import scenarios
 from app.workflow import solver
@@ -91,7 +91,7 @@ def _outcomes(seed=3):
 
 
 def test_the_plan_appears_under_the_topology_once_the_survey_has_aligned_it(wizard, tmp_path):
-    from app.core.flow import PageId
+    from app.core.site.flow import PageId
 
     plan = _placement(tmp_path)
     sc, rel, al = _outcomes()
@@ -195,8 +195,8 @@ def test_a_pdf_plan_that_cannot_be_rendered_is_one_line_naming_the_file(tmp_path
 def test_a_survey_that_contradicts_the_ranges_places_no_plan_under_the_topology(wizard, tmp_path):
     from dataclasses import replace
 
-    from app.core.acceptance import Acceptance
-    from app.core.flow import PageId
+    from app.core.site.acceptance import Acceptance
+    from app.core.site.flow import PageId
 
     plan = _placement(tmp_path)
     _, rel, al = _outcomes()

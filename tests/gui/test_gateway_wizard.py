@@ -10,7 +10,7 @@ import json
 import pytest
 
 import tests.test_commission_gateway as cli
-from app.core.site import load_site
+from app.core.site.layout import load_site
 from tests.helpers import run_uwbc
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.link.discovery import Candidate
 from app.link.portwatch import PortWatcher
 

@@ -12,8 +12,8 @@ import threading
 import numpy as np
 import pytest
 
-from app.core.flow import PageId
-from app.core.site import load_site
+from app.core.site.flow import PageId
+from app.core.site.layout import load_site
 from tests.gui.conftest import small_site
 
 WAIT_MS = 90_000

@@ -6,8 +6,8 @@ from dataclasses import replace
 
 from PySide6.QtGui import QColor
 
-from app.core.acceptance import Acceptance
-from app.core.flow import MIN_RANGES_PER_LINK, DeviceCal, PageId, ResultStatus, StopStatus
+from app.core.site.acceptance import Acceptance
+from app.core.site.flow import MIN_RANGES_PER_LINK, DeviceCal, PageId, ResultStatus, StopStatus
 from app.workflow.survey import COLUMNS
 from tests.gui.conftest import devices
 

@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from app.core.site import load_site
+from app.core.site.layout import load_site
 from app.store import CalibrationStore
 from tests.gui.conftest import small_site
 from tests.helpers import ROOT

@@ -15,8 +15,8 @@ import math
 import numpy as np
 import pytest
 
-from app.core.flow import Flow, Session
-from app.core.site import load_site
+from app.core.site.flow import Flow, Session
+from app.core.site.layout import load_site
 from app.resources import DEMO_SITE, DEMO_SURVEY
 from app.store import CalibrationStore
 from app.workflow.collect import Collector

@@ -17,7 +17,7 @@ import pyqtgraph as pg
 import pytest
 from PySide6.QtWidgets import QCheckBox, QHBoxLayout, QLabel, QPushButton, QWidget
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from tests.gui import screens
 from tests.gui.readability import (plot_problems, sibling_problems, text_item_problems,
                                    widget_problems)

@@ -21,8 +21,8 @@ TRUE_DELAYS_NS = {"A": 0.8, "B": -0.4, "C": 0.3, "D": -0.6}
 def result_doc() -> dict:
     """A real solve result (hall scenario, 8 anchors) as its JSON document."""
     from tests.fixtures import scenarios
-    from app.core.topology import SolveOptions, solve_topology
-    from app.core.topology_io import result_to_dict
+    from app.core.topology.pipeline import SolveOptions, solve_topology
+    from app.core.topology.result_json import result_to_dict
 
     sc = scenarios.hall(8, nlos_fraction=0.0)
     res = solve_topology(sc.ranges, sc.survey, SolveOptions(sigma_uwb_m=0.05))

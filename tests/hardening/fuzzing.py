@@ -23,7 +23,7 @@ from pathlib import Path
 
 from hypothesis import strategies as st
 
-from app.core.ids import is_valid_id
+from app.core.files.ids import is_valid_id
 from app.errors import InputError, ProtocolError
 from tests.hardening.common import DEMO_SITE, fresh_result, pairs_rows
 from tests.helpers import call_uwbc, one_line_error
@@ -209,7 +209,7 @@ def check_heatmap(doc) -> None:
 
 def check_site(doc) -> None:
     """The site reader (every command that takes a site calls it first)."""
-    from app.core.site import load_site
+    from app.core.site.layout import load_site
 
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "site.json"
@@ -245,7 +245,7 @@ def check_csv_pairs(text: str) -> None:
 
 def check_csv_ranges(text: str) -> None:
     """The ranges reader of ``uwbc solve``: a checked RangeData or one InputError."""
-    from app.core.ranging_data import parse_ranges
+    from app.core.topology.data import parse_ranges
 
     try:
         data = parse_ranges(text, source="ranges.csv")

@@ -149,7 +149,7 @@ def test_5_asymmetric_or_indefinite_anchor_covariance_is_refused(tmp_path):
 
 # --- 6, 7: one atomic writer ----------------------------------------------------------------
 def test_6_a_failing_png_write_keeps_the_old_png(tmp_path, monkeypatch):
-    import app.core.outputs as outputs
+    import app.core.files.outputs as outputs
 
     res = write_json(tmp_path / "r.json", fresh_result())
     png = tmp_path / "map.png"
@@ -168,7 +168,7 @@ def test_6_a_failing_png_write_keeps_the_old_png(tmp_path, monkeypatch):
 
 
 def test_7_planted_symlinks_are_never_followed(tmp_path):
-    from app.core.outputs import write_text
+    from app.core.files.outputs import write_text
 
     victim = tmp_path / "victim.txt"
     victim.write_text("keep me")
@@ -184,7 +184,7 @@ def test_7_planted_symlinks_are_never_followed(tmp_path):
 
 
 def test_7_two_writers_of_one_output_never_share_a_temporary_file(tmp_path):
-    from app.core.outputs import AtomicFile
+    from app.core.files.outputs import AtomicFile
 
     a, b = AtomicFile(tmp_path / "o.csv"), AtomicFile(tmp_path / "o.csv")
     assert a.tmp != b.tmp
@@ -235,7 +235,7 @@ def test_9_devices_csv_neutralises_formula_cells(tmp_path):
 
 
 def test_9_every_csv_writer_neutralises_formula_text_and_keeps_numbers(tmp_path):
-    from app.core.tables import write_csv
+    from app.core.files.tables import write_csv
 
     write_csv(tmp_path / "o.csv", ["id", "v"], [["=1+2", "-1.5"], ["+x", "-3"], ["\tT", "@"]])
     with (tmp_path / "o.csv").open(encoding="utf-8", newline="") as fh:
@@ -355,7 +355,7 @@ def test_12_impossible_commission_options_fail_before_anything_runs(tmp_path, op
 
 # --- Low items ------------------------------------------------------------------------------
 def test_low_lps_yaml_keys_read_back_as_the_ids():
-    from app.core.outputs import lps_yaml, yaml_key
+    from app.core.files.outputs import lps_yaml, yaml_key
 
     for text in ("010", "1e3", "yes", "A1", "x:y", "a\u2028b", "tab\there", "q\"uote"):
         key = yaml_key(text)

@@ -238,7 +238,7 @@ def test_low_the_ranges_reader_needs_memory_for_its_arrays_not_for_the_text(tmp_
 
     import numpy as np
 
-    from app.core.ranging_data import read_ranges
+    from app.core.topology.data import read_ranges
 
     rng = np.random.default_rng(3)
     true = rng.uniform(1.0, 30.0, 30_000)
@@ -266,8 +266,8 @@ def test_low_the_ranges_reader_needs_memory_for_its_arrays_not_for_the_text(tmp_
 
 def _whole_text_ranges(text, source):
     """The reader the streaming one replaced: every cell of the text parsed, then checked."""
-    from app.core.ranging_data import RANGE_COLUMNS, RangeData
-    from app.core.tables import parse_csv
+    from app.core.topology.data import RANGE_COLUMNS, RangeData
+    from app.core.files.tables import parse_csv
 
     t = parse_csv(text, RANGE_COLUMNS, source=source, what="ranges")
     m = len(t)
@@ -283,7 +283,7 @@ def test_low_the_streaming_ranges_reader_agrees_with_the_whole_text_reader(tmp_p
     import numpy as np
     from hypothesis import HealthCheck, given, settings
 
-    from app.core.ranging_data import read_ranges
+    from app.core.topology.data import read_ranges
     from tests.hardening import fuzzing
 
     path = tmp_path / "ranges.csv"
@@ -319,7 +319,7 @@ def test_low_the_streaming_ranges_reader_agrees_with_the_whole_text_reader(tmp_p
     (b"", "empty file"),
 ])
 def test_low_the_streaming_ranges_reader_names_file_row_line_and_column(tmp_path, data, where):
-    from app.core.ranging_data import read_ranges
+    from app.core.topology.data import read_ranges
     from app.errors import InputError
 
     path = tmp_path / "ranges.csv"
@@ -331,7 +331,7 @@ def test_low_the_streaming_ranges_reader_names_file_row_line_and_column(tmp_path
 
 
 def test_low_the_streaming_ranges_reader_drops_a_bom_and_keeps_line_numbers(tmp_path):
-    from app.core.ranging_data import read_ranges
+    from app.core.topology.data import read_ranges
 
     path = tmp_path / "ranges.csv"
     path.write_bytes(b"\xef\xbb\xbffrom,to,range_m,std_m\n\nA1,A2,5.0,\nA2,A3,4.5,0.1\n")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 
-from app.core.site import parse_site
+from app.core.site.layout import parse_site
 
 
 def pump(rec, until, timeout_s: float, what: str) -> None:

@@ -6,7 +6,7 @@ import queue
 
 import pytest
 
-from app.core.site import UwbConfig, load_site
+from app.core.site.layout import UwbConfig, load_site
 from app.errors import InputError, LinkError
 from app.link import protocol as P
 from app.link.device import DeviceClient
@@ -244,7 +244,7 @@ def test_every_command_of_a_new_client_is_executed_not_answered_from_the_reply_c
     """The device answers a retried token from its cache: a new client's (or a new program's)
     stop, start, stop must each be carried out, and a label set by one program must be what
     the next one reads (the simulator's truth)."""
-    from app.core.site import parse_site
+    from app.core.site.layout import parse_site
     from app.link.sim import Simulator
     from app.workflow.bench import prepare
     from app.workflow.station import client, identify

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.core.constants import TICK_S, WRAP_40
+from app.core.ranging.constants import TICK_S, WRAP_40
 
-from app.core.site import load_site
+from app.core.site.layout import load_site
 from app.link.recorder import Recorder
 from app.link.sim import Simulator
 from app.resources import DEMO_SITE

@@ -17,7 +17,7 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from app.core.site import parse_site
+from app.core.site.layout import parse_site
 from app.link import protocol as P
 from app.link.device import DeviceClient
 from app.link.reader import PortReader, Received

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core.site import UwbConfig
+from app.core.site.layout import UwbConfig
 from app.errors import ProtocolError
 from app.link import protocol as P
 from app.link.framing import MAX_ENCODED, MAX_PAYLOAD, FrameDecoder, crc16, encode_frame

@@ -11,7 +11,7 @@ import struct
 
 import pytest
 
-from app.core.site import load_site
+from app.core.site.layout import load_site
 from app.errors import ProtocolError
 from app.link import protocol as P
 from app.link.framing import FrameDecoder

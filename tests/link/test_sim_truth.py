@@ -14,8 +14,8 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from app.core.defaults import default_bias
-from app.core.site import load_site
+from app.core.ranging.defaults import default_bias
+from app.core.site.layout import load_site
 from app.link.recorder import CsvSpool, Recorder
 from app.link.sim import Simulator
 from app.resources import DEMO_SITE

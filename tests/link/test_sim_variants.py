@@ -9,10 +9,10 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S as C
-from app.core.constants import TICK_S
-from app.core.defaults import default_bias
-from app.core.site import parse_site
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S as C
+from app.core.ranging.constants import TICK_S
+from app.core.ranging.defaults import default_bias
+from app.core.site.layout import parse_site
 from app.link.recorder import Recorder
 from app.link.sim import Simulator
 from tests.link.simhelp import record_for
@@ -127,7 +127,7 @@ def test_hardware_delay_pair_placed_and_measured_by_laser(tmp_path):
 def test_nlos_links_follow_the_installed_positions():
     """A named NLOS link is NLOS only while both devices are installed: a device moved away
     (a calibration pair) has a clear line of sight, and moving it back restores the excess."""
-    from app.core.site import load_site
+    from app.core.site.layout import load_site
     from app.link.sim.aura import Network
     from app.resources import DEMO_SITE
 

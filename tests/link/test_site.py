@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from app.core.site import CLOCK_PPM_SPREAD, HW_DELAY_SPREAD_NS, load_site, parse_site
+from app.core.site.layout import CLOCK_PPM_SPREAD, HW_DELAY_SPREAD_NS, load_site, parse_site
 from app.errors import InputError
 from app.resources import DEMO_SITE
 

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from app.core import defaults as core_defaults
+from app.core.ranging import defaults as core_defaults
 from app.errors import InputError
 from app.resources import CALIBRATION_DB
 from app.store import CalibrationStore, UwbConfig, normalize_eui64

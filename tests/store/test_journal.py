@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.core.exchange import EXCHANGE_FIELD_NAMES, EXCHANGE_FIELDS
+from app.core.ranging.exchange import EXCHANGE_FIELD_NAMES, EXCHANGE_FIELDS
 from app.errors import InputError, StoreError
 from app.store import CalibrationStore
 

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from app.core.tables import Column, read_csv
+from app.core.files.tables import Column, read_csv
 from app.errors import InputError
 from app.resources import DEMO_SITE, DEMO_SURVEY
 from app.store import CalibrationStore

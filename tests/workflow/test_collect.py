@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S, TICK_S, WRAP_40
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S, TICK_S, WRAP_40
 from app.workflow.collect import Collector
 
 

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import pytest
 
-from app.core.flow import Flow, Session
+from app.core.site.flow import Flow, Session
 from app.link import protocol as P
 from app.link.sim import Simulator
 from app.store import CalibrationStore

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S
-from app.core.hwdelay import estimate_delays
-from app.core.power import LINEAR_REGIME_MAX_DBM
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S
+from app.core.ranging.hwdelay import estimate_delays
+from app.core.ranging.power import LINEAR_REGIME_MAX_DBM
 from app.errors import CalibrationError
 from app.workflow import devicecal as dc
 from app.workflow.collect import Exchanges

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.core.bias import shape_m
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S
-from app.core.defaults import default_bias
-from app.core.flow import DeviceCal
+from app.core.ranging.bias import shape_m
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S
+from app.core.ranging.defaults import default_bias
+from app.core.site.flow import DeviceCal
 from app.workflow import ranges as rg
 from app.workflow.collect import Exchanges
 

@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from app.core.site import load_site
+from app.core.site.layout import load_site
 from app.resources import DEMO_SITE
 from app.store import CalibrationStore
 from tests.workflow.resumehelp import recorded, run_killed_at, run_to_end, stored

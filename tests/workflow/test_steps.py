@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from app.core.flow import DeviceStatus, Flow, PageId, Session
+from app.core.site.flow import DeviceStatus, Flow, PageId, Session
 from app.store import CalibrationStore
 from app.workflow import ranges as rg
 from app.workflow.collect import Collector, Exchanges

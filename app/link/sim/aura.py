@@ -15,8 +15,8 @@ import math
 import random
 from dataclasses import dataclass
 
-from app.core.constants import DEFAULT_ANTENNA_DELAY_TICKS, TICK_S, WRAP_40
-from app.core.site import Site
+from app.core.ranging.constants import DEFAULT_ANTENNA_DELAY_TICKS, TICK_S, WRAP_40
+from app.core.site.layout import Site
 from app.link import protocol as P
 from app.link.sim.firmware import SimFirmware
 from app.link.sim.physics import C_M_S, Clock, LinkBudget, RadioModel

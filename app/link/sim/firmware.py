@@ -13,8 +13,8 @@ import logging
 from collections import deque
 from dataclasses import dataclass, field
 
-from app.core.constants import DEFAULT_ANTENNA_DELAY_TICKS
-from app.core.site import DeviceSpec, UwbConfig
+from app.core.ranging.constants import DEFAULT_ANTENNA_DELAY_TICKS
+from app.core.site.layout import DeviceSpec, UwbConfig
 from app.link import protocol as P
 
 log = logging.getLogger(__name__)

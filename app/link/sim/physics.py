@@ -10,9 +10,9 @@ import math
 import random
 from dataclasses import dataclass
 
-from app.core.constants import RX_LEVEL_A_DB, SPEED_OF_LIGHT_AIR_M_S, TICK_S
-from app.core.defaults import BiasCoefficients, default_bias
-from app.core.site import UwbConfig
+from app.core.ranging.constants import RX_LEVEL_A_DB, SPEED_OF_LIGHT_AIR_M_S, TICK_S
+from app.core.ranging.defaults import BiasCoefficients, default_bias
+from app.core.site.layout import UwbConfig
 
 C_M_S = SPEED_OF_LIGHT_AIR_M_S
 

@@ -19,9 +19,9 @@ import threading
 import time
 from pathlib import Path
 
-from app.core.constants import TICK_S
-from app.core.ids import check_id
-from app.core.site import Site, site_to_json
+from app.core.ranging.constants import TICK_S
+from app.core.files.ids import check_id
+from app.core.site.layout import Site, site_to_json
 from app.errors import InputError, ProtocolError
 from app.link import protocol as P
 from app.link.sim.aura import Network

@@ -1,6 +1,6 @@
 """The commissioning's step controllers: each step's procedure, without Qt (docs/wizard.md).
 
-One controller per step of :class:`app.core.flow.PageId`, over a
+One controller per step of :class:`app.core.site.flow.PageId`, over a
 :class:`~app.workflow.steps.base.StepContext` (the Session, the Flow, the database and a
 small :class:`~app.workflow.steps.base.StationPort`). The wizard's pages render a
 controller and forward the technician's input; ``uwbc commission`` drives the same
@@ -9,7 +9,7 @@ the flow's order, so a step added to the flow (an acceptance gate, a verificatio
 more entry here and one more page.
 """
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.workflow.steps.base import (HandsRequest, Message, StationPort, Step, StepContext,
                                      StepOptions, Task)
 from app.workflow.steps.connect import ConnectStep

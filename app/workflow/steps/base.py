@@ -22,7 +22,7 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
-from app.core.flow import Flow, PageId, Session, Verdict
+from app.core.site.flow import Flow, PageId, Session, Verdict
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +104,7 @@ class StepOptions:
     heatmap_step_m: float | None = None
     #: (height [m], std [m]) of every tag stop in the survey frame (the tag on a tripod).
     tag_height: tuple[float, float] | None = None
-    #: One range offset per device estimated with the positions (app.core.device_offsets).
+    #: One range offset per device estimated with the positions (app.core.topology.offsets).
     device_offsets: bool = False
 
 
@@ -112,7 +112,7 @@ class StepOptions:
 class StepContext:
     """What the steps of one commissioning share (mutable: the steps fill it in).
 
-    session/flow : the rules' view (app.core.flow). store : the calibration database.
+    session/flow : the rules' view (app.core.site.flow). store : the calibration database.
     station : the :class:`StationPort`. progress : the run's resume record
     (app.workflow.steps.resume.RunProgress) or None. radio : the devices' radio
     configuration (app.link.protocol.Config); shape : the RSSI bias shape in force.

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.workflow.station import remember_devices, statuses
 from app.workflow.steps.base import Step
 

@@ -13,7 +13,7 @@ from typing import Iterable
 
 import numpy as np
 
-from app.core.flow import MIN_RANGES_PER_LINK, StopStatus
+from app.core.site.flow import MIN_RANGES_PER_LINK, StopStatus
 
 
 class LinkCounter:

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.errors import CalibrationError
 from app.workflow import devicecal as dc
 from app.workflow import exports

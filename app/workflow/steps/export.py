@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.workflow import exports, solver
 from app.workflow.steps.base import Step, Task
 

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from app.core.flow import DeviceCal, DeviceStatus, PageId
+from app.core.site.flow import DeviceCal, DeviceStatus, PageId
 from app.workflow.collect import Exchanges
 from app.workflow.devicecal import ClockEstimate, PairRecording
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.errors import QualityError
 from app.workflow import accept, solver
 from app.workflow import ranges as rg
@@ -33,7 +33,7 @@ class SolveOutcome:
     rows: int
     dropped: int
     seconds: float
-    #: The survey judged against the ranges (aligned solves; app.core.acceptance).
+    #: The survey judged against the ranges (aligned solves; app.core.site.acceptance).
     acceptance: object = None
 
 

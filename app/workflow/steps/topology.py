@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from app.core.flow import MIN_ANCHORS_PER_STOP, MIN_TAG_STOPS, PageId
+from app.core.site.flow import MIN_ANCHORS_PER_STOP, MIN_TAG_STOPS, PageId
 from app.errors import CalibrationError, LinkError
 from app.workflow import devicecal as dc
 from app.workflow import ranges as rg
