@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="walk every page with simulated inputs (needs --simulate)")
     p.add_argument("--screenshots", metavar="DIR",
                    help="with --autopilot: save one PNG per page in DIR and export into DIR")
+    p.add_argument("--window", metavar="WxH", default="1280x820",
+                   help="with --autopilot: the window's size in pixels (default 1280x820; "
+                   "the smallest allowed is 1000x700)")
     p.add_argument("--speed", type=float, default=1.0,
                    help="with --simulate: simulated seconds per real second (default 1)")
     p.add_argument("--stop-seconds", type=float, default=3.0, metavar="S",
@@ -33,6 +36,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--autopilot needs --simulate SITE")
     if args.screenshots and not args.autopilot:
         raise InputError("--screenshots needs --autopilot")
+    window = _window(args.window)
+    if args.window != "1280x820" and not args.autopilot:
+        raise InputError("--window needs --autopilot")
     if not 0.01 <= args.speed <= 100:
         raise InputError(f"--speed {args.speed:g}: expected 0.01 ... 100")
     if not args.stop_seconds > 0:
@@ -52,4 +58,17 @@ def run(args: argparse.Namespace) -> int:
 
     return run_wizard(site=args.simulate, db=args.db, autopilot=args.autopilot,
                       screenshots=args.screenshots, speed=args.speed,
-                      stop_seconds=args.stop_seconds)
+                      stop_seconds=args.stop_seconds, window=window)
+
+
+def _window(text: str) -> tuple[int, int]:
+    """``WxH`` as (width, height) in pixels; one line naming the option when it is not."""
+    parts = text.lower().split("x")
+    try:
+        w, h = (int(v) for v in parts)
+    except ValueError:
+        raise InputError(f"--window {text}: expected WIDTHxHEIGHT in pixels, e.g. 1366x768") from None
+    if not (1000 <= w <= 7680 and 700 <= h <= 4320):
+        raise InputError(f"--window {text}: expected 1000x700 ... 7680x4320 (the wizard's "
+                         "minimum is 1000x700)")
+    return w, h

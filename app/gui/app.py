@@ -30,8 +30,10 @@ STYLE = RESOURCES / "style.qss"
 class Autopilot(QObject):
     """Drives a CommissioningWizard through every page (see module docstring)."""
 
-    def __init__(self, wizard, shots: Path | None, page_timeout_s: float = PAGE_TIMEOUT_S) -> None:
+    def __init__(self, wizard, shots: Path | None, page_timeout_s: float = PAGE_TIMEOUT_S,
+                 window: tuple[int, int] = (1280, 820)) -> None:
         super().__init__(wizard)
+        self.window = window
         self.wizard = wizard
         self.shots = shots
         self.page_timeout_s = page_timeout_s
@@ -48,7 +50,7 @@ class Autopilot(QObject):
                                 if self.wizard.currentId() >= 0 else "")
 
     def start(self) -> None:
-        self.wizard.resize(1280, 820)  # the same pictures on every machine
+        self.wizard.resize(*self.window)  # the same pictures on every machine
         self.wizard.ask_before_closing = False
         self.wizard.ctx.status_message.connect(
             lambda text: print(f"uwbc wizard: {text}", file=sys.stderr, flush=True))
@@ -134,7 +136,8 @@ def build_wizard(site: str | None, db: str | None, speed: float = 1.0, stop_seco
 
 
 def run_wizard(site: str | None, db: str | None, autopilot: bool = False,
-               screenshots: str | None = None, speed: float = 1.0, stop_seconds: float = 3.0) -> int:
+               screenshots: str | None = None, speed: float = 1.0, stop_seconds: float = 3.0,
+               window: tuple[int, int] = (1280, 820)) -> int:
     """Show the wizard; with ``autopilot`` walk every page (PNG per page in ``screenshots``).
 
     Returns 0, or 1 when the autopilot could not complete a page.
@@ -146,7 +149,7 @@ def run_wizard(site: str | None, db: str | None, autopilot: bool = False,
     wizard = build_wizard(site, db, speed, stop_seconds)
     pilot = None
     if autopilot:
-        pilot = Autopilot(wizard, shots)
+        pilot = Autopilot(wizard, shots, window=window)
         pilot.start()
     wizard.finished.connect(lambda _: app.quit())
     wizard.show()

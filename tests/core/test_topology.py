@@ -278,3 +278,20 @@ def test_anchors_at_one_height_without_tags_or_survey_is_a_clear_error():
     data, _, _ = _synthetic(anchors, np.zeros((0, 3)))
     with pytest.raises(CalibrationError, match="survey the heights"):
         solve_topology(data)
+
+
+def test_a_given_sigma_far_from_the_scatter_is_named_with_its_value_and_an_action():
+    """Ranges with 0.02 m noise solved with sigma_UWB 0.10 m: chi2/dof about 0.04. The
+    warning names the given 0.100 m (not the link model's b of 0) and the sigma that fits;
+    the same ranges each carrying a std of 0.10 m name their stated uncertainties."""
+    sc = scenarios.hall(3, sigma_m=0.02)
+    res = solve_topology(sc.ranges, sc.survey, SolveOptions(sigma_uwb_m=0.10))
+    said = [w for w in res.warnings if "chi2 / dof" in w]
+    assert len(said) == 1 and "sigma_UWB = 0.100 m" in said[0], res.warnings
+    assert "better" in said[0] and "pessimistic" in said[0]
+    fits = float(said[0].split("about ")[1].split(" m")[0])
+    assert 0.012 <= fits <= 0.03  # the truth is 0.02 m
+    own = RangeData.from_rows(*_rows(sc.ranges), std_m=np.full(sc.ranges.range_m.size, 0.10))
+    res = solve_topology(own, sc.survey, SolveOptions(sigma_uwb_m=0.10))
+    said = [w for w in res.warnings if "chi2 / dof" in w]
+    assert len(said) == 1 and "their stated uncertainties" in said[0], res.warnings

@@ -199,6 +199,21 @@ def mirror_check(model: nls.Model, done, prep: Prepared,
             "the ambiguity"], delta, mirrored
 
 
+def _variance_factor_warning(f: float, prep: Prepared, sigma_m: float) -> str:
+    """What a variance factor far from 1 means, against what the ranges were weighted with
+    (one sigma_UWB, or each link's own std), and what to do."""
+    own = prep.links is not None and bool(np.all(prep.links.own))
+    what = "their stated uncertainties" if own else f"sigma_UWB = {sigma_m:.3f} m"
+    ratio = np.sqrt(f)
+    if f > 1:
+        return (f"the ranges miss the fit {ratio:.1f} times more than {what} allows "
+                f"(chi2 / dof = {f:.2f}): the predicted errors are too optimistic; look for "
+                "biased links (NLOS, reflections) or give a larger sigma_UWB")
+    better = "" if own else f"; a sigma_UWB of about {sigma_m * ratio:.3f} m fits them"
+    return (f"the ranges fit {1 / ratio:.1f} times better than {what} assumes (chi2 / dof = "
+            f"{f:.2f}): the predicted errors are pessimistic, not wrong{better}")
+
+
 def sigma_warnings(prep: Prepared, done, model: nls.Model, sigma: float, estimated: bool) -> list[str]:
     """Range sigma consistency: the variance factor when sigma was given, correlated errors
     (pairs disagree far more than repeated rows scatter) when it was estimated."""
@@ -209,10 +224,7 @@ def sigma_warnings(prep: Prepared, done, model: nls.Model, sigma: float, estimat
     if not estimated and dof > 0:
         f = float(np.sum(done.lin.s[act] ** 2) / dof)
         if f > 4.0 or f < 0.25:
-            how = "more" if f > 1 else "less"
-            out.append(f"the ranges scatter {np.sqrt(f):.1f} times {how} than sigma_UWB = "
-                       f"{sigma:.3f} m says (chi2 / dof = {f:.2f}); check the given sigma or "
-                       "look for biased links")
+            out.append(_variance_factor_warning(f, prep, sigma))
     lk = prep.links
     k = float(np.median(prep.pairs.count))
     if estimated and lk is not None and lk.repeats and k >= 2 and lk.row_sigma_m > 0 \

@@ -183,7 +183,8 @@ def solve_topology(data: RangeData, survey: Survey | None = None,
             more, delta, _ = mirror_check(model, done, prep, opts.mirror_delta_chi2)
         warnings += more
     sigma = state["sigma"]
-    warnings += sigma_warnings(prep, done, model, sigma, est)
+    # the given sigma when it is the whole link sigma (b = 0 then), else the estimate
+    warnings += sigma_warnings(prep, done, model, sigma if est else opts.sigma_uwb_m, est)
     warnings += rejection_warning(model, done, opts.sigma_uwb_m)
     amb = heights.ambiguous_anchors(model, done.fit.x, done.fit.offset_m, heights.z_free(prep),
                                     prep.is_tag, done.active, AMBIGUOUS_DELTA_CHI2,
