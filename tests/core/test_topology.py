@@ -283,7 +283,8 @@ def test_anchors_at_one_height_without_tags_or_survey_is_a_clear_error():
 def test_a_given_sigma_far_from_the_scatter_is_named_with_its_value_and_an_action():
     """Ranges with 0.02 m noise solved with sigma_UWB 0.10 m: chi2/dof about 0.04. The
     warning names the given 0.100 m (not the link model's b of 0) and the sigma that fits;
-    the same ranges each carrying a std of 0.10 m name their stated uncertainties."""
+    the same ranges each carrying a std of 0.10 m: conservative figures, nothing to do, no
+    warning."""
     sc = scenarios.hall(3, sigma_m=0.02)
     res = solve_topology(sc.ranges, sc.survey, SolveOptions(sigma_uwb_m=0.10))
     said = [w for w in res.warnings if "chi2 / dof" in w]
@@ -294,4 +295,4 @@ def test_a_given_sigma_far_from_the_scatter_is_named_with_its_value_and_an_actio
     own = RangeData.from_rows(*_rows(sc.ranges), std_m=np.full(sc.ranges.range_m.size, 0.10))
     res = solve_topology(own, sc.survey, SolveOptions(sigma_uwb_m=0.10))
     said = [w for w in res.warnings if "chi2 / dof" in w]
-    assert len(said) == 1 and "their stated uncertainties" in said[0], res.warnings
+    assert said == [], res.warnings

@@ -223,7 +223,10 @@ def sigma_warnings(prep: Prepared, done, model: nls.Model, sigma: float, estimat
     dof = int(act.sum()) - model.layout()["dk"] - 3 * model.layout()["ne"]
     if not estimated and dof > 0:
         f = float(np.sum(done.lin.s[act] ** 2) / dof)
-        if f > 4.0 or f < 0.25:
+        own = prep.links is not None and bool(np.all(prep.links.own))
+        # ranges better than their own stated std: the 3-sigma figures are conservative and
+        # there is nothing to do, so nothing is said
+        if f > 4.0 or (f < 0.25 and not own):
             out.append(_variance_factor_warning(f, prep, sigma))
     lk = prep.links
     k = float(np.median(prep.pairs.count))
