@@ -208,12 +208,14 @@ class Commissioning(QObject):
             _ports, benched, lines = value
             for line in lines:
                 self.say("info", line)
-            if benched:
-                for b in benched:
-                    self.identities[b.identity.port] = b.identity
-                    self._ranging_on[b.identity.id] = False  # back in its box until needed
-                self._on_identified_many([b.identity for b in benched])
+            for b in benched:
+                self.identities[b.identity.port] = b.identity
+                self._ranging_on[b.identity.id] = False  # back in its box until needed
+            # the USB ports are asked first: with only the benched devices known, the connect
+            # page would count as complete before the gateway has answered
             self.simulator_ready.emit()
+            if benched:
+                self._on_identified_many([b.identity for b in benched])
 
         self.hands.finished.connect(done)
 

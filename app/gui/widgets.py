@@ -193,6 +193,10 @@ class FlowPage(QWizardPage):
         if lost:
             text = (f"Link lost to {', '.join(lost)}: check the USB cable. Nothing recorded is "
                     "lost, and the wizard carries on when the link is back.")
+            relays = [d for d in lost if d in self.ctx.gateways()] if self.ctx.radio_only else []
+            if relays and len(relays) == len(self.ctx.gateways()):
+                text += (f" {', '.join(relays)} is the gateway: until it is back nothing is "
+                         f"heard from the {len(self.ctx.radio_only)} radio-only devices.")
         else:
             text = ""
         if text != self.banner.text():
