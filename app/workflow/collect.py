@@ -53,6 +53,13 @@ class Exchanges:
     def __len__(self) -> int:
         return int(self.a.size)
 
+    def subset(self, rows: np.ndarray) -> "Exchanges":
+        """The exchanges where ``rows`` (a bool mask or indices) selects them; ids and stops
+        unchanged."""
+        return Exchanges(self.ids, self.stops, self.a[rows], self.b[rows], self.time_s[rows],
+                         self.range_m[rows], self.rssi_dbm[rows], self.ppm[rows],
+                         self.stop[rows], self.ds[rows])
+
     def between(self, x: str, y: str) -> np.ndarray:
         """(n,) bool: exchanges between devices x and y, either direction."""
         if x not in self.ids or y not in self.ids:

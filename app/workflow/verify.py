@@ -109,10 +109,12 @@ class PointCheck:
 def point_ranges(ex: Exchanges, cals, shape, anchors: Sequence[str], tag: str,
                  points: Points) -> dict[str, dict[str, tuple[float, float, int]]]:
     """{point id: {anchor: (mean range [m], its std [m], count)}} from the exchanges."""
+    names = {stop_name(tag, p): p for p in points.ids}
+    # only the points' exchanges (the anchors keep ranging: the rest is most of the rows)
+    ex = ex.subset(np.isin(ex.stop, [k for k, s in enumerate(ex.stops) if s in names]))
     data = rg.topology_ranges(ex, cals, shape, anchors, [tag])
     data, _ = rg.drop_moving_rows(data)
     ids = data.device_ids
-    names = {stop_name(tag, p): p for p in points.ids}
     out: dict[str, dict[str, list[float]]] = {p: {} for p in points.ids}
     for i, j, r in zip(data.from_index, data.to_index, data.range_m):
         a, b = ids[i], ids[j]
