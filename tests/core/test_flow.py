@@ -220,7 +220,14 @@ def test_verification_needs_points_inside_their_3_sigma_or_a_decision():
     assert Flow().check(PageId.VERIFY, s).ok
     s.verification = tuple((f"P{k}", k >= 1) for k in range(10))  # 9 of 10
     s.accept_failed_verification = False
-    assert Flow().check(PageId.VERIFY, s).ok
+    v = Flow().check(PageId.VERIFY, s)
+    assert v.ok and v.warnings == ("9 of 10 verification points within their predicted "
+                                   "3-sigma; outside: P0",)
+    # all inside: worth knowing, nothing to look at
+    s.verification = tuple((f"P{k}", True) for k in range(10))
+    v = Flow().check(PageId.VERIFY, s)
+    assert v.ok and not v.warnings and v.notes == ("10 of 10 verification points within "
+                                                   "their predicted 3-sigma",)
 
 
 def test_export_is_done_when_something_was_exported():

@@ -390,7 +390,9 @@ class Flow:
             if s.accept_failed_verification:
                 return Verdict.of([], [text])
             return Verdict.of([text], [])
-        return Verdict.of([], [line] + ([f"outside: {_names(failed)}"] if failed else []))
+        if failed:  # accepted, but some points are worth a look
+            return Verdict.of([], [f"{line}; outside: {_names(failed)}"])
+        return Verdict.of([], [], [line])
 
     def _check_export(self, s: Session) -> Verdict:
         if not s.exported:
