@@ -42,7 +42,9 @@ def written(tmp_path_factory):
         sim.call({"cmd": "relay", "loss": 0.2, "latency_s": 0.05, "deaf": ["A7"]})
         reader = PortReader(sim.port_paths()["GW"], queue.Queue(200_000)).start()
         try:
-            results = write_devices(reader, _targets(site), gateway="GW", timeout_s=0.3)
+            # an attempt waits 1 s: on a loaded machine the simulator lags, and a shorter wait
+            # turns its late answers into losses (the 20 % relay loss makes the retries)
+            results = write_devices(reader, _targets(site), gateway="GW", timeout_s=1.0)
         finally:
             reader.stop()
         truth = {d["id"]: d for d in sim.call({"cmd": "truth"})["site"]["devices"]}
