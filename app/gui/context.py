@@ -26,6 +26,9 @@ from app.gui.workers import LinkHub
 from app.workflow import devicecal as dc
 from app.workflow.collect import Collector
 from app.workflow.gateway import RelayedCollector, radio_only
+
+#: How well a tripod holds the tag at its height [m] (the wizard's "tag on a tripod").
+TRIPOD_STD_M = 0.02
 from app.workflow.simsite import SimulatedSite
 from app.workflow.station import config_key
 from app.workflow.steps import (ConnectStep, RunProgress, SolveOutcome, StepContext, StepOptions,
@@ -395,7 +398,16 @@ class Commissioning(QObject):
         return self.solver.start(solve_task, self.collector.snapshot(), dict(self.session.calibrations),
                                  self.bias_shape(), self.anchors, self.tags, survey,
                                  sigma_uwb_m=opts.sigma_uwb_m, heatmap_step_m=opts.heatmap_step_m,
-                                 progress=True)
+                                 tag_height=opts.tag_height if survey is not None else None,
+                                 device_offsets=opts.device_offsets, progress=True)
+
+    def set_tag_height(self, height_m: float | None, std_m: float = TRIPOD_STD_M) -> None:
+        """The tag rides on a tripod at ``height_m`` in the survey's frame (None: it does not);
+        the next solve with the survey uses it (the same option as ``--tag-height``)."""
+        from dataclasses import replace
+
+        value = None if height_m is None else (float(height_m), float(std_m))
+        self.steps.options = replace(self.steps.options, tag_height=value)
 
     def take_outcome(self, out: SolveOutcome) -> None:
         """A finished solve: keep it and tell the flow."""

@@ -4,7 +4,7 @@ legend outside the data, and a scale bar for enlarged ellipses.
 Labels are placed in pixels (scene coordinates) after the view's range is known: each label
 tries eight positions around its point at growing distances and takes the first one that
 overlaps no label placed before, no marker and stays inside the plot; points closer than a
-few pixels share one label ("A1, A4"). When every place within GAPS_PX covers a label,
+few pixels share one label ("A1, A4"). A label placed far from its point gets a thin line to it. When every place within GAPS_PX covers a label,
 places further out are tried; when none is free either, the group is placed again with points
 farther apart sharing labels ("8, 10"), so that labels do not sit on each other. The views call :func:`place_labels` on every redraw
 and whenever the view is resized or its range changes.
@@ -29,6 +29,8 @@ MERGE_PX = 9.0
 GAPS_PX = (3.0, 12.0, 24.0, 40.0)
 #: Further distances [px], tried only when every place at GAPS_PX covers another label.
 FAR_GAPS_PX = (56.0, 76.0, 100.0)
+#: A label farther than this [px] from its point gets a thin line to it.
+LEADER_PX = 18.0
 #: Placements tried with a growing merge distance before labels may cover each other.
 MERGE_ROUNDS = 6
 
@@ -82,6 +84,7 @@ class Labels:
         self.items: list[pg.TextItem] = []
         self.names: list[str] = []
         self.xy = np.zeros((0, 2))
+        self.leader: pg.PlotCurveItem | None = None
 
     def set(self, names, xy) -> None:
         self.names = [str(n) for n in names]
@@ -91,6 +94,9 @@ class Labels:
         for t in self.items:
             self.plot.removeItem(t)
         self.items = []
+        if self.leader is not None:
+            self.plot.removeItem(self.leader)
+            self.leader = None
 
     def item(self, k: int, text: str) -> pg.TextItem:
         """The ``k``-th label showing ``text``: the one already on the plot when there is one
@@ -106,6 +112,19 @@ class Labels:
         self.plot.addItem(t)
         self.items.append(t)
         return t
+
+    def set_leaders(self, points) -> None:
+        """Thin lines from points to their labels placed far away ([start, end, ...] in the
+        plot's coordinates); one item for all of them."""
+        if not points and self.leader is None:
+            return
+        if self.leader is None:
+            self.leader = pg.PlotCurveItem(pen=pg.mkPen(self.colour, width=1), connect="pairs")
+            self.leader.setZValue(29)
+            self.plot.addItem(self.leader)
+        xs = np.array([q.x() for q in points], dtype=float)
+        ys = np.array([q.y() for q in points], dtype=float)
+        self.leader.setData(xs, ys, connect="pairs")
 
     def keep(self, n: int) -> None:
         """Remove the labels after the first ``n``."""
@@ -147,17 +166,36 @@ def place_labels(plot: pg.PlotItem, groups: list[Labels], markers_xy=(), avoid=(
             merge_px *= 1.6  # crowded: nearby points share labels, then try again
         if rects is None:  # the last round, placed whatever it costs
             rects = _place_group(g, px, merge_px, placed, blocked, bounds, force=True)
-        for t, r in zip(g.items, rects):
+        segments = []
+        for t, (r, p) in zip(g.items, rects):
             t.setPos(vb.mapSceneToView(r.topLeft()))
-        placed.extend(rects)
+            if _distance(r, p) > LEADER_PX:  # far from its point: a line says whose it is
+                q = _nearest_on(r, p)
+                d = math.hypot(q.x() - p.x(), q.y() - p.y())
+                start = QPointF(p.x() + (q.x() - p.x()) * MARKER_PX / d,
+                                p.y() + (q.y() - p.y()) * MARKER_PX / d)
+                segments += [vb.mapSceneToView(start), vb.mapSceneToView(q)]
+        g.set_leaders(segments)
+        placed.extend(r for r, _ in rects)
         g.keep(len(rects))
 
 
+def _nearest_on(r: QRectF, p: QPointF) -> QPointF:
+    """The point of rectangle ``r`` nearest to ``p``."""
+    return QPointF(min(max(p.x(), r.left()), r.right()), min(max(p.y(), r.top()), r.bottom()))
+
+
+def _distance(r: QRectF, p: QPointF) -> float:
+    q = _nearest_on(r, p)
+    return math.hypot(q.x() - p.x(), q.y() - p.y())
+
+
 def _place_group(g: Labels, px: np.ndarray, merge_px: float, placed, blocked, bounds: QRectF,
-                 force: bool = False) -> list[QRectF] | None:
-    """The rectangles of the group's labels (points within ``merge_px`` sharing one); None
-    when one of them finds no place clear of the other labels (unless ``force``)."""
-    rects: list[QRectF] = []
+                 force: bool = False) -> list[tuple[QRectF, QPointF]] | None:
+    """(rectangle, its point) of each of the group's labels (points within ``merge_px``
+    sharing one); None when one of them finds no place clear of the other labels (unless
+    ``force``)."""
+    rects: list[tuple[QRectF, QPointF]] = []
     for n, (text, k) in enumerate(merge_close(g.names, px, merge_px)):
         t = g.item(n, text)
         size = t.textItem.boundingRect()
@@ -165,13 +203,13 @@ def _place_group(g: Labels, px: np.ndarray, merge_px: float, placed, blocked, bo
         p = QPointF(px[k, 0], px[k, 1])
         own = QRectF(p.x() - MARKER_PX, p.y() - MARKER_PX, 2 * MARKER_PX, 2 * MARKER_PX)
         others = [b for b in blocked if b != own]
-        taken = placed + rects
+        taken = placed + [r for r, _ in rects]
         best = _best_place(p, w, h, taken, others, bounds, GAPS_PX)
         if _overlap(best, taken) > 0:  # look further out
             best = _best_place(p, w, h, taken, others, bounds, GAPS_PX + FAR_GAPS_PX)
             if _overlap(best, taken) > 0 and not force:
                 return None
-        rects.append(best)
+        rects.append((best, p))
     return rects
 
 

@@ -12,8 +12,9 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QPushButton,
-                               QTableWidget, QTableWidgetItem, QVBoxLayout)
+from PySide6.QtWidgets import (QAbstractItemView, QCheckBox, QDoubleSpinBox, QHBoxLayout,
+                               QHeaderView, QLabel, QPushButton, QTableWidget, QTableWidgetItem,
+                               QVBoxLayout)
 
 from app.core.site.flow import MIN_PARTNERS, MIN_TAG_STOPS, PageId, ResultStatus
 from app.errors import UwbcError
@@ -73,6 +74,25 @@ class TopologyPage(FlowPage):
         self.solve_label = QLabel("")
         self.solve_label.setWordWrap(True)
         side.addWidget(self.solve_label)
+        tripod = QHBoxLayout()
+        self.tripod = QCheckBox("The tag rides on a tripod at")
+        self.tripod.setToolTip(
+            "Every tag stop at this height (+-2 cm) in the survey's frame, as --tag-height: "
+            "with all stops at one height the anchors' heights are otherwise ambiguous. Used "
+            "once the survey aligns the anchors.")
+        self.tripod_height = QDoubleSpinBox()
+        self.tripod_height.setRange(0.05, 20.0)
+        self.tripod_height.setDecimals(2)
+        self.tripod_height.setSingleStep(0.05)
+        self.tripod_height.setValue(1.50)
+        self.tripod_height.setSuffix(" m")
+        self.tripod_height.setEnabled(False)
+        tripod.addWidget(self.tripod)
+        tripod.addWidget(self.tripod_height)
+        tripod.addStretch(1)
+        side.addLayout(tripod)
+        self.tripod.toggled.connect(self._tripod_changed)
+        self.tripod_height.valueChanged.connect(self._tripod_changed)
         row.addLayout(side, 2)
         self.body.addLayout(row, 1)
         buttons = QHBoxLayout()
@@ -110,6 +130,11 @@ class TopologyPage(FlowPage):
         ctx.solver.progressed.connect(self._solve_progress)
         ctx.result_changed.connect(self._result_changed)
         self.show_floor_plan()
+
+    def _tripod_changed(self, *args) -> None:
+        on = self.tripod.isChecked()
+        self.tripod_height.setEnabled(on)
+        self.ctx.set_tag_height(self.tripod_height.value() if on else None)
 
     @property
     def n_stops(self) -> int:

@@ -160,6 +160,15 @@ def test_a_cluster_with_no_free_place_still_has_no_label_on_another(qtbot):
     px = np.array([[q.x(), q.y()] for q in (pw.getViewBox().mapViewToScene(pg.Point(*p))
                                              for p in xy)])
     assert len(labels.items) < len(merge_close(names, px))
+    # labels pushed far out have a line to their point: each ends on a label's box
+    assert labels.leader is not None
+    xs, ys = labels.leader.getData()
+    assert len(xs) >= 2 and len(xs) % 2 == 0
+    vb = pw.getViewBox()
+    boxes = [t.mapRectToScene(t.boundingRect()).adjusted(-1, -1, 1, 1) for t in labels.items]
+    for x, y in zip(xs[1::2], ys[1::2]):
+        end = vb.mapViewToScene(pg.Point(float(x), float(y)))
+        assert any(b.contains(end) for b in boxes)
 
 
 def test_the_checks_find_clipped_text_and_overlapping_labels(qtbot):
