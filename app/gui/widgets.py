@@ -10,7 +10,7 @@ from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtWidgets import (QHBoxLayout, QLabel, QProgressBar, QPushButton, QSizePolicy,
                                QVBoxLayout, QWidget, QWizardPage)
 
-from app.core.flow import TITLES, PageId, Verdict
+from app.core.site.flow import TITLES, PageId, Verdict
 
 #: Pages re-read the session and their data this often [ms] (not once per message).
 REFRESH_MS = 200
@@ -193,6 +193,10 @@ class FlowPage(QWizardPage):
         if lost:
             text = (f"Link lost to {', '.join(lost)}: check the USB cable. Nothing recorded is "
                     "lost, and the wizard carries on when the link is back.")
+            relays = [d for d in lost if d in self.ctx.gateways()] if self.ctx.radio_only else []
+            if relays and len(relays) == len(self.ctx.gateways()):
+                text += (f" {', '.join(relays)} is the gateway: until it is back nothing is "
+                         f"heard from the {len(self.ctx.radio_only)} radio-only devices.")
         else:
             text = ""
         if text != self.banner.text():
