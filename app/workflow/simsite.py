@@ -39,7 +39,22 @@ START_TIMEOUT_S = 30.0
 FOLDER_PREFIX = "uwbc-site-"
 #: File in such a folder with the owner's and the simulator's process ids.
 OWNER_FILE = "owner.pid"
+#: The simulator process's messages (its stderr), in its folder.
+SIM_LOG = "simulator.log"
+#: How much of that file a failed start shows [bytes].
+LOG_TAIL_BYTES = 4096
 _PR_SET_PDEATHSIG = 1
+
+
+def _tail(path: Path) -> str:
+    """The end of the simulator's log, stripped ("" when there is none)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - LOG_TAIL_BYTES))
+            return f.read().decode(errors="replace").strip()
+    except OSError:
+        return ""
 
 
 def _die_with_parent_preexec():
@@ -158,11 +173,15 @@ class SimulatedSite:
                str(self._dir / "ports"), "--control", str(sock), "--ports-file", str(ports_file),
                "--speed", f"{self.speed:g}", "--parent-pipe", str(life_r),
                "--owned-dir", str(self._dir)]
+        # The simulator's messages go to a file in its folder, not to a pipe: a pipe nobody
+        # reads fills after 64 KiB and then blocks the simulator in its next message.
+        log_path = self._dir / SIM_LOG
         try:
-            self._proc = subprocess.Popen(
-                cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                env=env, start_new_session=True, pass_fds=(life_r,),
-                preexec_fn=_die_with_parent_preexec())
+            with open(log_path, "wb") as err_file:
+                self._proc = subprocess.Popen(
+                    cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err_file,
+                    env=env, start_new_session=True, pass_fds=(life_r,),
+                    preexec_fn=_die_with_parent_preexec())
         except BaseException:
             os.close(life_w)
             self._lifeline = None
@@ -174,7 +193,7 @@ class SimulatedSite:
         deadline = time.monotonic() + START_TIMEOUT_S
         while not (ports_file.exists() and sock.exists()):
             if self._proc.poll() is not None:
-                err = (self._proc.stderr.read() or b"").decode(errors="replace").strip()
+                err = _tail(log_path)
                 self.close()
                 raise InputError(err.splitlines()[-1] if err else "the simulator did not start")
             if time.monotonic() > deadline:
@@ -210,9 +229,6 @@ class SimulatedSite:
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait(5)
-            for pipe in (proc.stderr, proc.stdin):
-                if pipe is not None:
-                    pipe.close()
         self.control = None
         if self._dir is not None:
             shutil.rmtree(self._dir, ignore_errors=True)

@@ -108,3 +108,22 @@ def test_a_stale_folder_of_a_dead_owner_is_removed_at_the_next_start(tmp_path):
     foreign.mkdir()
     assert clean_stale_folders(tmp_path) == [stale]
     assert not stale.exists() and alive.exists() and foreign.exists()
+
+
+def test_the_simulators_messages_go_to_a_file_not_an_unread_pipe(tmp_path):
+    """A pipe nobody reads fills after 64 KiB and then blocks the simulator in its next
+    message (and with it every port): its stderr is a file in its folder."""
+    from app.core.site.layout import load_site
+    from app.workflow.simsite import SIM_LOG, SimulatedSite
+
+    site = SimulatedSite(load_site(DEMO_SITE), speed=1.0, site_path=DEMO_SITE)
+    try:
+        site.start()
+        pid = site._proc.pid
+        target = os.readlink(f"/proc/{pid}/fd/2")
+        assert target.endswith(SIM_LOG) and "pipe:" not in target, target
+        assert Path(target).is_file()
+        assert site.request("truth")["site"]["devices"]  # and it answers
+    finally:
+        site.close()
+    assert not _running(pid)
