@@ -2,7 +2,7 @@
 
 :class:`Commissioning` lives in the GUI thread. It owns the simulator (when simulating),
 the :class:`app.gui.workers.LinkHub`, the background runners and the calibration database,
-and keeps the :class:`app.core.flow.Session` the flow rules read. Exchanges from the link
+and keeps the :class:`app.core.site.flow.Session` the flow rules read. Exchanges from the link
 workers go into the current phase's :class:`app.workflow.collect.Collector`; pages read
 snapshots of it from their timers, never once per message.
 
@@ -19,13 +19,16 @@ from pathlib import Path
 
 from PySide6.QtCore import QObject, Signal
 
-from app.core.flow import Flow, Session
-from app.core.site import Site, load_site
+from app.core.site.flow import Flow, Session
+from app.core.site.layout import Site, load_site
 from app.gui.background import BackgroundRunner
 from app.gui.workers import LinkHub
 from app.workflow import devicecal as dc
 from app.workflow.collect import Collector
 from app.workflow.gateway import RelayedCollector, radio_only
+
+#: How well a tripod holds the tag at its height [m] (the wizard's "tag on a tripod").
+TRIPOD_STD_M = 0.02
 from app.workflow.simsite import SimulatedSite
 from app.workflow.station import config_key
 from app.workflow.steps import (ConnectStep, RunProgress, SolveOutcome, StepContext, StepOptions,
@@ -95,7 +98,7 @@ class Commissioning(QObject):
         self.session_id: int | None = None
         #: Verification points measured on the verify page (app.workflow.verify.PointCheck).
         self.verification: list | None = None
-        #: A placed floor plan (app.core.floorplan.FloorPlan) and its image, for the report.
+        #: A placed floor plan (app.core.site.floorplan.FloorPlan) and its image, for the report.
         self.floor_plan = None
         self.floor_plan_path: str | None = None
         self.topology: SolveOutcome | None = None
@@ -208,12 +211,14 @@ class Commissioning(QObject):
             _ports, benched, lines = value
             for line in lines:
                 self.say("info", line)
-            if benched:
-                for b in benched:
-                    self.identities[b.identity.port] = b.identity
-                    self._ranging_on[b.identity.id] = False  # back in its box until needed
-                self._on_identified_many([b.identity for b in benched])
+            for b in benched:
+                self.identities[b.identity.port] = b.identity
+                self._ranging_on[b.identity.id] = False  # back in its box until needed
+            # the USB ports are asked first: with only the benched devices known, the connect
+            # page would count as complete before the gateway has answered
             self.simulator_ready.emit()
+            if benched:
+                self._on_identified_many([b.identity for b in benched])
 
         self.hands.finished.connect(done)
 
@@ -393,7 +398,16 @@ class Commissioning(QObject):
         return self.solver.start(solve_task, self.collector.snapshot(), dict(self.session.calibrations),
                                  self.bias_shape(), self.anchors, self.tags, survey,
                                  sigma_uwb_m=opts.sigma_uwb_m, heatmap_step_m=opts.heatmap_step_m,
-                                 progress=True)
+                                 tag_height=opts.tag_height if survey is not None else None,
+                                 device_offsets=opts.device_offsets, progress=True)
+
+    def set_tag_height(self, height_m: float | None, std_m: float = TRIPOD_STD_M) -> None:
+        """The tag rides on a tripod at ``height_m`` in the survey's frame (None: it does not);
+        the next solve with the survey uses it (the same option as ``--tag-height``)."""
+        from dataclasses import replace
+
+        value = None if height_m is None else (float(height_m), float(std_m))
+        self.steps.options = replace(self.steps.options, tag_height=value)
 
     def take_outcome(self, out: SolveOutcome) -> None:
         """A finished solve: keep it and tell the flow."""

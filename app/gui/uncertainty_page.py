@@ -15,7 +15,7 @@ import numpy as np
 from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QPushButton,
                                QTableWidget, QTableWidgetItem, QVBoxLayout)
 
-from app.core.flow import PageId
+from app.core.site.flow import PageId
 from app.gui.heatmap_view import HeatmapView
 from app.gui.turns import TURNS
 from app.gui.views import ElevationView
@@ -43,13 +43,17 @@ class UncertaintyPage(FlowPage):
         row.addWidget(self.heatmap, 3)
         side = QVBoxLayout()
         self.elevation = ElevationView()
-        side.addWidget(self.elevation, 2)
+        # at the minimum window size the elevation needs the height more than the table
+        # (its labels crowd; the table scrolls)
+        self.elevation.setMinimumHeight(190)
+        side.addWidget(self.elevation, 3)
         side.addWidget(QLabel("Rejected ranges (outliers: NLOS or reflections):"))
         self.outliers = QTableWidget(0, 3)
         self.outliers.setHorizontalHeaderLabels(("link", "range [m]", "residual [m]"))
         self.outliers.setEditTriggers(QAbstractItemView.EditTrigger.NoEditTriggers)
         self.outliers.verticalHeader().setVisible(False)
         self.outliers.horizontalHeader().setSectionResizeMode(QHeaderView.ResizeMode.Stretch)
+        self.outliers.setMinimumHeight(84)
         side.addWidget(self.outliers, 1)
         self.status = QLabel("")
         self.status.setWordWrap(True)
@@ -170,7 +174,7 @@ class UncertaintyPage(FlowPage):
 
     def _failed(self, run_id: int, message: str) -> None:
         if run_id == self.solve_run:
-            from app.core.flow import ResultStatus
+            from app.core.site.flow import ResultStatus
 
             self.ctx.session.result = ResultStatus(False, message, True)
             self.progress.idle(f"solve failed: {message}")

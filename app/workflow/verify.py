@@ -2,7 +2,7 @@
 
 The technician tape-measures a few points on the floor (``id,x,y,z[,std_m]`` in metres),
 puts the tag on each, and the commissioning locates it from its ranges to the anchors with
-the anchors' own uncertainty (paper eq. 17, app.core.localize). Each point's horizontal
+the anchors' own uncertainty (paper eq. 17, app.core.uncertainty.localize). Each point's horizontal
 error against the tape (the quantity the map shows) is compared with the horizontal
 3-sigma the commissioning predicts there for that measurement (eq. 17's covariance: the
 anchors' uncertainty and the averaged ranges' sigma, plus the tape's own std): pass or
@@ -22,10 +22,10 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from app.core import heatmap as hm
-from app.core.acceptance import survey_units
-from app.core.localize import localize_tag
-from app.core.tables import Column, format_float, read_csv, write_csv
+from app.core.uncertainty import heatmap as hm
+from app.core.site.acceptance import survey_units
+from app.core.uncertainty.localize import localize_tag
+from app.core.files.tables import Column, format_float, read_csv, write_csv
 from app.errors import InputError
 from app.workflow import ranges as rg
 from app.workflow.collect import Collector, Exchanges
@@ -109,10 +109,12 @@ class PointCheck:
 def point_ranges(ex: Exchanges, cals, shape, anchors: Sequence[str], tag: str,
                  points: Points) -> dict[str, dict[str, tuple[float, float, int]]]:
     """{point id: {anchor: (mean range [m], its std [m], count)}} from the exchanges."""
+    names = {stop_name(tag, p): p for p in points.ids}
+    # only the points' exchanges (the anchors keep ranging: the rest is most of the rows)
+    ex = ex.subset(np.isin(ex.stop, [k for k, s in enumerate(ex.stops) if s in names]))
     data = rg.topology_ranges(ex, cals, shape, anchors, [tag])
     data, _ = rg.drop_moving_rows(data)
     ids = data.device_ids
-    names = {stop_name(tag, p): p for p in points.ids}
     out: dict[str, dict[str, list[float]]] = {p: {} for p in points.ids}
     for i, j, r in zip(data.from_index, data.to_index, data.range_m):
         a, b = ids[i], ids[j]
