@@ -5,11 +5,11 @@ simulator's truth."""
 import numpy as np
 import pytest
 
-from app.core import links
+from app.core.topology import links
 
 from tests.fixtures import scenarios
-from app.core.ranging_data import RangeData, canonical
-from app.core.topology import SolveOptions, solve_topology
+from app.core.topology.data import RangeData, canonical
+from app.core.topology.pipeline import SolveOptions, solve_topology
 from app.errors import InputError
 from tests.bench import system_mc
 
@@ -127,7 +127,7 @@ def test_many_rejections_warn_with_the_likely_cause():
 def test_outlier_test_quantiles_are_the_chi2_and_normal_ones():
     from scipy import stats
 
-    from app.core import outliers
+    from app.core.topology import outliers
 
     act = np.ones(200, dtype=bool)
     assert outliers._bonferroni(act, 0.05) == pytest.approx(stats.norm.isf(0.05 / 400),
@@ -138,7 +138,7 @@ def test_folded_site_is_solved_again_from_tag_stops_at_one_height():
     # seed 51: NLOS ranges scatter the start's tag heights by metres; the robust pass pinned
     # them to the tags-below bound and the refits folded the east half of the site across the
     # surveyed anchors' plane (tags 3 m above the truth, the whole site nearer its mirror)
-    from app.core import geometry as geo
+    from app.core.topology import geometry as geo
 
     sc = scenarios.industrial(51)
     res = solve_topology(sc.ranges, sc.survey, SolveOptions(sigma_ga_m=sc.sigma_ga_m))
@@ -157,8 +157,9 @@ def test_sandwich_covariance_covers_a_device_whose_links_are_biased():
     that the link sigma (0.05 m) does not know. The Laplace covariance then almost never
     covers A5 in 3 sigma; the sandwich (never narrower than it) mostly does, and where the
     model is right it stays near the Laplace coverage (97 % expected in 3-D)."""
-    from app.core import covariance as cov
-    from app.core import nls, robust_cov
+    from app.core.topology import covariance as cov
+    from app.core.topology import nls
+    from app.core.topology import robust_cov
 
     rng = np.random.default_rng(4)
     anchors = np.array([[0, 0, 3], [10, 0, 3], [10, 8, 3], [0, 8, 3], [5, 4, 2.5]], float)
@@ -200,7 +201,7 @@ def test_nlos_heavy_site_lets_the_hidden_excesses_go(monkeypatch):
     the final one-sided Cauchy pass over the inliers brings the free anchors closer to the
     truth than the least-squares fit of the same inliers; a hall without NLOS is left as the
     least-squares fit (nothing rejected, so it does not count as NLOS-heavy)."""
-    from app.core import robust_cov
+    from app.core.topology import robust_cov
 
     def free_sq(res, sc):
         full = set(sc.survey.ids)
