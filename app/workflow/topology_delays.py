@@ -2,7 +2,7 @@
 database as hardware-delay estimates of method "topology" (``--store-offsets``).
 
 A device's offset o [m] (every range it takes part in is o longer) is the hardware delay
-X = 2 o / c [ns] (app.core.device_offsets.offset_to_delay_ns; paper eq. 9-11). Only devices
+X = 2 o / c [ns] (app.core.topology.offsets.offset_to_delay_ns; paper eq. 9-11). Only devices
 whose offset is identifiable one by one are stored, with their std. The ranges name devices
 by their short id (A1, T1; a tag stop T1@3 belongs to T1): the database finds the device by
 that short id or label, or by its EUI-64 when the id is one. A measured delay in force is
@@ -16,7 +16,7 @@ import logging
 import time
 from dataclasses import dataclass
 
-from app.core.device_offsets import OffsetEstimate, delay_estimates
+from app.core.topology.offsets import OffsetEstimate, delay_estimates
 from app.errors import InputError
 from app.store.values import normalize_eui64
 

@@ -11,10 +11,11 @@ Numbers over the free anchors of all seeds:
 * reference: one median per link, ordinary least squares, no outlier test (issue 9's plain
   reference), from the same start.
 Rows: default settings; ``--tag-height 1.5:0.02``.
-The 1.3 x, 90 % and no-mirror targets of issue 9 are not reached yet: they print OPEN and do
-not fail ``make bench``; two regression guards (2.5 x, 70 %) do. Likewise the 1.0 s end to
-end ``uwbc solve`` on the warehouse (OPEN; docs/system-calibration.md), gated by its parts
-being at least 1.2 x faster than the former pipeline's in the same run.
+The 1.3 x target of issue 9 is not reached yet: it prints OPEN and does not fail
+``make bench``; the 90 % coverage and no-mirror targets are met and gate, with a regression
+guard on the ratio (1.8 x). Likewise the 1.0 s end to end ``uwbc solve`` on the warehouse
+(OPEN; docs/system-calibration.md), gated by its parts being at least 1.2 x faster than the
+former pipeline's in the same run.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from tests.fixtures import scenarios
-from app.core.topology import SolveOptions
+from app.core.topology.pipeline import SolveOptions
 from tests.bench import system_mc
 
 SEEDS = int(os.environ.get("UWBC_BENCH_SITE_SEEDS", "100"))
@@ -78,8 +79,8 @@ def _timed_run(cmd: list[str], env: dict, repeat: int = 3) -> tuple[float, float
 
 #: What ``uwbc solve RANGES --survey SURVEY`` imports (app.commands.solve.run), and what the
 #: former pipeline imported on top (the acceptance's scipy.stats, scipy.optimize, Rotation).
-_IMPORTS = ("import app.cli, app.commands.solve, app.core.ranging_data, app.core.topology, "
-            "app.core.outputs, app.core.topology_io, app.workflow.accept, app.workflow.survey")
+_IMPORTS = ("import app.cli, app.commands.solve, app.core.topology.data, app.core.topology.pipeline, "
+            "app.core.files.outputs, app.core.topology.result_json, app.workflow.accept, app.workflow.survey")
 _FORMER_IMPORTS = "; import scipy.stats, scipy.optimize, scipy.spatial.transform"
 
 
@@ -97,15 +98,17 @@ def speed() -> None:
     """``uwbc solve`` on the warehouse end to end (best of 3, a new interpreter each), and
     its parts (import, read, solve, write) against the former pipeline's in the same run:
     the former imports (scipy.stats, scipy.optimize, Rotation for the acceptance), the former
-    Schur term (one sparse product C C', app.core.schur_groups.schur_term_sparse) and the
+    Schur term (one sparse product C C', app.core.topology.schur_groups.schur_term_sparse) and the
     former result JSON (the anchor covariance as rows of text). The solve part is both solves
     of ``uwbc solve`` (with the survey, and without it for the acceptance)."""
     import tempfile
 
-    from app.core import covariance, schur_groups, topology_io
-    from app.core.acceptance import assess
-    from app.core.ranging_data import read_ranges, read_survey
-    from app.core.topology import solve_topology
+    from app.core.topology import covariance
+    from app.core.topology import schur_groups
+    from app.core.topology import result_json as topology_io
+    from app.core.site.acceptance import assess
+    from app.core.topology.data import read_ranges, read_survey
+    from app.core.topology.pipeline import solve_topology
     from app.workflow.survey import check_file
 
     wh = scenarios.warehouse(0, 400)
@@ -218,15 +221,13 @@ def main() -> int:
           d["rmse_xy_m"] <= 1.3 * d["rmse_xy_good_m"],
           f"{d['rmse_xy_m'] / d['rmse_xy_good_m']:.2f} x", gating=False)
     check("default 3-sigma coverage >= 90 %", d["coverage"] >= 0.90,
-          f"{100 * d['coverage']:.1f} %", gating=False)
-    check("no mirrored solution", all(r["mirrored"] == 0 for r in rows.values()),
-          f"{sum(r['mirrored'] for r in rows.values())} mirrored", gating=False)
-    # regression guards of what is reached (1.94 x and 75.6 % on 100 seeds)
-    check("default xy RMSE within 2.5 x the good-links solve (no regression)",
-          d["rmse_xy_m"] <= 2.5 * d["rmse_xy_good_m"],
-          f"{d['rmse_xy_m'] / d['rmse_xy_good_m']:.2f} x")
-    check("default 3-sigma coverage >= 70 % (no regression)", d["coverage"] >= 0.70,
           f"{100 * d['coverage']:.1f} %")
+    check("no mirrored solution", all(r["mirrored"] == 0 for r in rows.values()),
+          f"{sum(r['mirrored'] for r in rows.values())} mirrored")
+    # regression guard of what is reached (1.56 x on 100 seeds)
+    check("default xy RMSE within 1.8 x the good-links solve (no regression)",
+          d["rmse_xy_m"] <= 1.8 * d["rmse_xy_good_m"],
+          f"{d['rmse_xy_m'] / d['rmse_xy_good_m']:.2f} x")
     speed()
     print(f"\nrealistic site benchmark: {time.perf_counter() - t0:.0f} s, "
           f"{len(failures)} target(s) missed{': ' + ', '.join(failures) if failures else ''}")

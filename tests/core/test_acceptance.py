@@ -1,4 +1,4 @@
-"""The acceptance gate (app.core.acceptance) on synthetic halls: truth is the hall's layout.
+"""The acceptance gate (app.core.site.acceptance) on synthetic halls: truth is the hall's layout.
 
 A good survey passes; two swapped rows, a one-cell typo and a survey in centimetres are
 named for what they are, on every seed.
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from tests.fixtures import scenarios
-from app.core.acceptance import assess, survey_units
-from app.core.ranging_data import Survey
-from app.core.topology import SolveOptions, solve_topology
+from app.core.site.acceptance import assess, survey_units
+from app.core.topology.data import Survey
+from app.core.topology.pipeline import SolveOptions, solve_topology
 
 SEEDS = range(4)
 #: Ranges per pair: a commissioning averages many (the demo: hundreds per link).
@@ -108,7 +108,7 @@ def test_a_survey_in_cm_or_mm_is_named_from_the_magnitudes(factor, unit):
 def test_the_rigid_fit_recovers_a_known_motion_and_mirror(seed):
     """Noise-free rows moved by a known rotation and translation (mirrored for odd seeds),
     one row surveyed in z only: the fit puts every row on its surveyed coordinates."""
-    from app.core import acceptance as acc
+    from app.core.site import acceptance as acc
 
     rng = np.random.default_rng(seed)
     rel = rng.uniform(-15, 15, (6, 3))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from tests.fixtures import scenarios
-from app.core.topology import SolveOptions, solve_topology
-from app.core.topology_io import read_result, result_from_dict, result_to_dict, write_result
+from app.core.topology.pipeline import SolveOptions, solve_topology
+from app.core.topology.result_json import read_result, result_from_dict, result_to_dict, write_result
 from app.errors import InputError
 
 
@@ -70,7 +70,7 @@ def test_bad_result_files_are_named_errors(tmp_path, text, msg):
 
 
 def test_json_text_round_trip(result):
-    from app.core.topology_io import result_from_json, result_to_json
+    from app.core.topology.result_json import result_from_json, result_to_json
     back = result_from_json(result_to_json(result))
     assert np.allclose(back.positions_m, result.positions_m, atol=1e-12)
     with pytest.raises(InputError, match="not valid JSON"):
@@ -80,7 +80,7 @@ def test_json_text_round_trip(result):
 def test_a_big_anchor_covariance_is_packed_exactly_and_read_back(result, tmp_path, monkeypatch):
     """Above PACK_ABOVE entries the joint anchor covariance is base64 float64 (version 2):
     the same values bit for bit, through the file and the schema check."""
-    from app.core import topology_io
+    from app.core.topology import result_json as topology_io
 
     small = result_to_dict(result)
     assert small["version"] == 1 and isinstance(small["anchor_covariance"], list)
@@ -98,7 +98,7 @@ def test_a_big_anchor_covariance_is_packed_exactly_and_read_back(result, tmp_pat
 
 
 def _packed_doc(result, monkeypatch):
-    from app.core import topology_io
+    from app.core.topology import result_json as topology_io
 
     monkeypatch.setattr(topology_io, "PACK_ABOVE", 0)
     return result_to_dict(result)
@@ -120,7 +120,7 @@ def test_a_damaged_packed_covariance_is_a_named_error(result, monkeypatch, chang
 @pytest.mark.parametrize("edit, msg", [("asym", "not symmetric"), ("nan", "not a finite"),
                                        ("indefinite", "positive semi-definite")])
 def test_a_packed_covariance_gets_the_same_checks_as_lists(result, monkeypatch, edit, msg):
-    from app.core.result_schema import pack_matrix
+    from app.core.topology.result_schema import pack_matrix
 
     doc = _packed_doc(result, monkeypatch)
     c = result.anchor_cov_m2.copy()

@@ -8,9 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from app.core import device_offsets
-from app.core.constants import SPEED_OF_LIGHT_AIR_M_S
-from app.core.topology import SolveOptions, solve_topology
+from app.core.topology import offsets as device_offsets
+from app.core.ranging.constants import SPEED_OF_LIGHT_AIR_M_S
+from app.core.topology.pipeline import SolveOptions, solve_topology
 from app.store import CalibrationStore
 from app.workflow.topology_delays import store_offsets
 from tests.fixtures import scenarios
