@@ -7,9 +7,10 @@ import logging
 import os
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
+
+from app.commands import SignalFlag
 
 from app.commands.solve import tag_height
 
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
                              verify_path=args.verify, technician=args.technician or "",
                              restart=args.restart)
     t0 = time.monotonic()
-    stop = threading.Event()
+    stop = SignalFlag()  # set from signal handlers: no lock
 
     def progress(fraction: float, text: str) -> None:
         head = "      " if fraction < 0 else f"{100 * fraction:4.0f} %"
@@ -173,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
 
         sv = check.survey
         plan = load_plan(args.floor_plan, {d: p for d, p in zip(sv.ids, sv.xyz_m)})
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, stop.set) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         store = CalibrationStore(Path(args.db) if args.db else default_db_path())
     except BaseException:

@@ -6,8 +6,9 @@ import argparse
 import logging
 import signal
 import sys
-import threading
 from pathlib import Path
+
+from app.commands import SignalFlag
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     if not ports:
         raise InputError("no port to record from: give PORT..., --ports-file or --scan")
     store = CalibrationStore(db_path)
-    stop = threading.Event()
+    stop = SignalFlag()  # set from signal handlers: no lock
 
     def progress(p: Progress) -> None:
         print(f"uwbc record: {p.elapsed_s:6.1f} s  {p.exchanges} exchanges  {p.rate_per_s:.0f}/s  "
@@ -120,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
     rec = Recorder(ports, None, link_factory=lambda name: SerialLink(name, args.baud),
                    progress=progress, should_stop=stop.is_set, sink=spool,
                    all_gone_s=ALL_PORTS_GONE_S)
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, stop.set) for s in (signal.SIGINT, signal.SIGTERM)}
     sid = None
     writer = None
     opened = False

@@ -70,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     port_dir = Path(tempfile.mkdtemp(prefix="uwbc-sim-")) if own_dir else Path(args.port_dir)
     control = Path(args.control) if args.control else port_dir / "control.sock"
     sim = Simulator(site, port_dir, speed=args.speed, control_path=control)
-    previous = {s: signal.signal(s, lambda *_: sim.stop()) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, lambda *_: sim.stop_from_signal())
+                for s in (signal.SIGINT, signal.SIGTERM)}
     orphaned = threading.Event()
     parent_pid = os.getppid()
     if args.parent_pipe is not None:

@@ -127,3 +127,71 @@ def test_the_simulators_messages_go_to_a_file_not_an_unread_pipe(tmp_path):
     finally:
         site.close()
     assert not _running(pid)
+
+
+@pytest.mark.parametrize("command", ["simulate", "commission"])
+def test_a_burst_of_signals_stops_the_command_and_never_deadlocks_it(tmp_path, command):
+    """SIGTERM from the owner and from the kernel, or Ctrl-C twice, can arrive while the
+    first handler runs. A handler taking a lock (threading.Event.set) deadlocked on the
+    second one: both threads waiting on that lock forever."""
+    args = (["simulate", str(DEMO_SITE), "--port-dir", str(tmp_path / "ports")]
+            if command == "simulate" else COMMANDS["commission"](tmp_path))
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp_path)}
+    proc = subprocess.Popen([sys.executable, "-m", "app", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        ready = (lambda: (tmp_path / "ports").is_dir() and any((tmp_path / "ports").iterdir())) \
+            if command == "simulate" else \
+            (lambda: bool(list(tmp_path.glob(f"{FOLDER_PREFIX}*/ports.txt"))))
+        while not ready():
+            assert proc.poll() is None and time.monotonic() < deadline, "did not start"
+            time.sleep(0.05)
+        for _ in range(300):
+            try:
+                os.kill(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                break
+        proc.wait(20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+            pytest.fail("the command did not end within 20 s of the signals (deadlocked)")
+
+
+def test_a_second_signal_inside_the_first_handler_does_not_block(tmp_path):
+    """The nested case itself: the first handler is inside the stop (holding whatever the
+    stop takes) when the second signal's handler runs on the same thread. The handlers the
+    commands install take no lock, so the second one returns at once."""
+    import threading
+
+    from app.commands import SignalFlag
+    from app.core.site.layout import load_site
+    from app.link.sim import Simulator
+
+    sim = Simulator(load_site(DEMO_SITE), tmp_path / "ports")
+    flag = SignalFlag()
+    done = threading.Event()
+
+    def nested() -> None:
+        with sim._stop._cond:       # the first handler, inside Event.set
+            sim.stop_from_signal()  # the second, on the same thread
+        flag.set(signal.SIGTERM, None)
+        flag.set(signal.SIGTERM, None)
+        done.set()
+
+    t = threading.Thread(target=nested, daemon=True)
+    t.start()
+    assert done.wait(5), "the second handler blocked on the first one's lock"
+    assert sim.stopping() and flag.is_set()
+    # what the handlers did before: Event.set inside Event.set blocks for good
+    blocked = threading.Event()
+
+    def old_nested() -> None:
+        with sim._stop._cond:
+            sim._stop.set()
+        blocked.set()
+
+    threading.Thread(target=old_nested, daemon=True).start()
+    assert not blocked.wait(0.5)

@@ -78,6 +78,8 @@ class Simulator(InstallerCommands):
         self.relay = RelayAir(self.network, random.Random(site.seed ^ 0xAE41A))
         self._requests: queue.Queue = queue.Queue()
         self._stop = threading.Event()
+        #: Set by :meth:`stop_from_signal`: a plain flag, no lock (see there).
+        self._signalled = False
         self._thread: threading.Thread | None = None
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
@@ -126,8 +128,23 @@ class Simulator(InstallerCommands):
         self._loop()
 
     def stop(self) -> None:
-        """Ask the loop to finish (safe from signal handlers and other threads)."""
+        """Ask the loop to finish (from another thread; a signal handler calls
+        :meth:`stop_from_signal`)."""
         self._stop.set()
+        self._wake()
+
+    def stop_from_signal(self) -> None:
+        """Ask the loop to finish, from a signal handler: no lock is taken. ``Event.set``
+        takes one, and a second signal arriving while the first handler holds it (SIGTERM from
+        the owner and from the kernel when the owner dies) deadlocked the process."""
+        self._signalled = True
+        self._wake()
+
+    def stopping(self) -> bool:
+        """True once :meth:`stop` or :meth:`stop_from_signal` was called."""
+        return self._signalled or self._stop.is_set()
+
+    def _wake(self) -> None:
         try:
             os.write(self._wake_w, b"x")
         except OSError:
@@ -169,7 +186,7 @@ class Simulator(InstallerCommands):
     def _loop(self) -> None:
         self.ready.set()
         try:
-            while not self._stop.is_set():
+            while not self.stopping():
                 self._step()
                 waits = [self._wake_r] + ([self._server] if self._server is not None else [])
                 try:
@@ -195,8 +212,8 @@ class Simulator(InstallerCommands):
         now = self.sim_time()
         net = self.network
         net.reboot_due(now)
-        net.advance(now, self._stop.is_set)
-        if self._stop.is_set():
+        net.advance(now, self.stopping)
+        if self.stopping():
             return
         self.relay.service(now)
         for dev_id, port in self.ports.items():
