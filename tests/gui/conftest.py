@@ -47,3 +47,11 @@ def small_site(path, *, anchors: int = 5, stops: int = 5, seed: int = 11) -> str
            "tag_path": [list(p) for p in path_pts]}
     path.write_text(json.dumps(doc))
     return str(path)
+
+
+def go_to(w, qtbot, pid, timeout_ms: int = 90_000):
+    """Wait until the wizard's page is complete, press Next, and check that ``pid`` is shown."""
+    qtbot.waitUntil(w.currentPage().isComplete, timeout=timeout_ms)
+    w.next()
+    assert w.currentId() == int(pid)
+    return w.currentPage()

@@ -12,6 +12,7 @@ import pytest
 
 from app.core.site.flow import PageId
 from app.core.site.layout import load_site
+from tests.gui.conftest import go_to
 
 WAIT_MS = 120_000
 
@@ -47,10 +48,7 @@ def gw(qapp, tmp_path_factory):
 
 
 def _go(w, qtbot, pid):
-    qtbot.waitUntil(w.currentPage().isComplete, timeout=WAIT_MS)
-    w.next()
-    assert w.currentId() == int(pid)
-    return w.currentPage()
+    return go_to(w, qtbot, pid, WAIT_MS)
 
 
 def test_the_bench_and_the_pairs_of_radio_only_devices(gw, qtbot):

@@ -14,7 +14,7 @@ import pytest
 
 from app.core.site.flow import PageId
 from app.core.site.layout import load_site
-from tests.gui.conftest import small_site
+from tests.gui.conftest import go_to, small_site
 
 WAIT_MS = 90_000
 
@@ -35,11 +35,7 @@ def live(qapp, tmp_path_factory):
 
 
 def _go(w, qtbot, pid):
-    page = w.currentPage()
-    qtbot.waitUntil(page.isComplete, timeout=WAIT_MS)
-    w.next()
-    assert w.currentId() == int(pid)
-    return w.currentPage()
+    return go_to(w, qtbot, pid, WAIT_MS)
 
 
 def test_every_usb_device_is_identified(live, qtbot):

@@ -185,12 +185,13 @@ def test_a_second_signal_inside_the_first_handler_does_not_block(tmp_path):
     t.start()
     assert done.wait(5), "the second handler blocked on the first one's lock"
     assert sim.stopping() and flag.is_set()
+    sim.close()
     # what the handlers did before: Event.set inside Event.set blocks for good
-    blocked = threading.Event()
+    blocked, event = threading.Event(), threading.Event()
 
     def old_nested() -> None:
-        with sim._stop._cond:
-            sim._stop.set()
+        with event._cond:
+            event.set()
         blocked.set()
 
     threading.Thread(target=old_nested, daemon=True).start()
